@@ -1,0 +1,1 @@
+"""Rig, magnet and sensor specifications and small sample recordings (package data)."""

@@ -1,0 +1,88 @@
+"""Minimal, exact SO(3)/SE(3) helpers in numpy, batched over leading axes.
+
+Conventions match GTSAM: a pose is (R, p) with R the world-from-sensor rotation and p
+the sensor position in the world frame; tangent vectors are ξ = [ω, v] (rad, m), and
+``se3_retract`` is GTSAM's Pose3 Expmap applied on the right, T·Exp(ξ).
+"""
+
+import numpy as np
+
+_SMALL_ANGLE = 1e-8  # rad; below this, second-order Taylor expansions are exact to double precision
+
+
+def hat(w):
+    """Skew-symmetric matrices [w]× of shape (..., 3, 3) from vectors w of shape (..., 3)."""
+    w = np.asarray(w, dtype=float)
+    zero = np.zeros(w.shape[:-1])
+    wx, wy, wz = w[..., 0], w[..., 1], w[..., 2]
+    return np.stack(
+        [
+            np.stack([zero, -wz, wy], axis=-1),
+            np.stack([wz, zero, -wx], axis=-1),
+            np.stack([-wy, wx, zero], axis=-1),
+        ],
+        axis=-2,
+    )
+
+
+def _rodrigues_coefficients(theta):
+    """Return a = sin θ / θ, b = (1 − cos θ) / θ², c = (θ − sin θ) / θ³, safe at θ → 0."""
+    small = theta < _SMALL_ANGLE
+    t = np.where(small, 1.0, theta)
+    t2 = t * t
+    a = np.where(small, 1.0 - theta**2 / 6.0, np.sin(t) / t)
+    b = np.where(small, 0.5 - theta**2 / 24.0, (1.0 - np.cos(t)) / t2)
+    c = np.where(small, 1.0 / 6.0 - theta**2 / 120.0, (t - np.sin(t)) / (t2 * t))
+    return a, b, c
+
+
+def so3_exp(w):
+    """Rotation matrices Exp(w), shape (..., 3, 3), from rotation vectors w (..., 3) in rad."""
+    w = np.asarray(w, dtype=float)
+    theta = np.linalg.norm(w, axis=-1)
+    a, b, _ = _rodrigues_coefficients(theta)
+    W = hat(w)
+    return np.eye(3) + a[..., None, None] * W + b[..., None, None] * (W @ W)
+
+
+def so3_log(R):
+    """Rotation vectors (..., 3) in rad of rotation matrices R (..., 3, 3); angle in [0, π]."""
+    R = np.asarray(R, dtype=float)
+    cos_theta = np.clip((np.trace(R, axis1=-2, axis2=-1) - 1.0) / 2.0, -1.0, 1.0)
+    theta = np.arccos(cos_theta)
+    vee = np.stack(
+        [R[..., 2, 1] - R[..., 1, 2], R[..., 0, 2] - R[..., 2, 0], R[..., 1, 0] - R[..., 0, 1]],
+        axis=-1,
+    )
+    sin_theta = np.sin(theta)
+    near_pi = theta > np.pi - 1e-4
+    small = theta < _SMALL_ANGLE
+    scale = np.where(small | near_pi, 0.5, theta / (2.0 * np.where(small | near_pi, 1.0, sin_theta)))
+    w = scale[..., None] * vee
+    if np.any(near_pi):
+        # Near π the antisymmetric part vanishes; take the axis from R + I instead.
+        B = (R + np.eye(3)) / 2.0
+        diag = np.diagonal(B, axis1=-2, axis2=-1)
+        k = np.argmax(diag, axis=-1)
+        col = np.take_along_axis(B, k[..., None, None].repeat(3, axis=-1), axis=-2)[..., 0, :]
+        axis = col / np.linalg.norm(col, axis=-1, keepdims=True)
+        sign = np.where(np.sum(axis * vee, axis=-1) < 0.0, -1.0, 1.0)
+        w = np.where(near_pi[..., None], (sign * theta)[..., None] * axis, w)
+    return w
+
+
+def se3_retract(R, p, xi):
+    """T·Exp(ξ) for poses (R (..., 3, 3), p (..., 3)) and tangents ξ = [ω, v] (..., 6).
+
+    Returns the new (R, p). Identical to GTSAM's ``Pose3.retract`` with its Expmap
+    retraction: R' = R Exp(ω), p' = p + R J_l(ω) v with J_l the SO(3) left Jacobian.
+    """
+    xi = np.asarray(xi, dtype=float)
+    w, v = xi[..., :3], xi[..., 3:]
+    theta = np.linalg.norm(w, axis=-1)
+    _, b, c = _rodrigues_coefficients(theta)
+    W = hat(w)
+    left_jacobian = np.eye(3) + b[..., None, None] * W + c[..., None, None] * (W @ W)
+    R_new = R @ so3_exp(w)
+    p_new = p + np.einsum("...ij,...j->...i", R, np.einsum("...ij,...j->...i", left_jacobian, v))
+    return R_new, p_new

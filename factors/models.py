@@ -1,0 +1,59 @@
+"""Sensor-frame measurement models with analytic Jacobians on SE(3).
+
+Pose T = (R, p): R (..., 3, 3) world-from-sensor rotation, p (..., 3) sensor position in
+the world frame (m). Jacobians are with respect to the right perturbation T·Exp(ξ),
+ξ = [ω, v] (rad, m), so they have 6 columns: d/dω then d/dv. To first order the
+perturbation moves R → R (I + [ω]×) and p → p + R v.
+"""
+
+import numpy as np
+
+from factors.dipole import summed_field_world
+from factors.lie import hat
+
+
+def _rotate_to_sensor(R, vector_world):
+    return np.einsum("...ji,...j->...i", R, vector_world)
+
+
+def field_in_sensor(R, p, epm_position, epm_axis, epm_moment):
+    """Summed EPM field in the sensor frame, Rᵀ Σ_j B_j(p), and its Jacobian.
+
+    EPM arrays as in ``factors.dipole.summed_field_world`` (world frame). Returns the
+    field (..., 3) in T and the Jacobian (..., 3, 6) in T/rad and T/m.
+    """
+    R = np.asarray(R, dtype=float)
+    field_world, gradient_world = summed_field_world(p, epm_position, epm_axis, epm_moment)
+    field_sensor = _rotate_to_sensor(R, field_world)
+    d_rotation = hat(field_sensor)
+    d_translation = np.swapaxes(R, -1, -2) @ gradient_world @ R
+    return field_sensor, np.concatenate([d_rotation, d_translation], axis=-1)
+
+
+def field_norm(R, p, epm_position, epm_axis, epm_moment):
+    """Norm of the summed EPM field |Σ_j B_j(p)| in T and its Jacobian (..., 1, 6).
+
+    Frame-independent: the rotation columns are zero; R is needed only to express the
+    translation perturbation, which is along the sensor axes.
+    """
+    R = np.asarray(R, dtype=float)
+    field_world, gradient_world = summed_field_world(p, epm_position, epm_axis, epm_moment)
+    norm = np.linalg.norm(field_world, axis=-1)
+    unit = field_world / norm[..., None]
+    d_translation = np.einsum("...i,...ij,...jk->...k", unit, gradient_world, R)
+    jacobian = np.concatenate([np.zeros_like(d_translation), d_translation], axis=-1)
+    return norm, jacobian[..., None, :]
+
+
+def gravity_direction(R, up_world):
+    """Unit 'up' direction in the sensor frame, Rᵀ û, and its Jacobian (..., 3, 6).
+
+    ``up_world`` (..., 3) is the world up direction, û = −g/|g|. An accelerometer at rest
+    reads specific force along +û, so the model is compared with accel/|accel|.
+    """
+    R = np.asarray(R, dtype=float)
+    up_world = np.asarray(up_world, dtype=float)
+    up_world = up_world / np.linalg.norm(up_world, axis=-1, keepdims=True)
+    up_sensor = _rotate_to_sensor(R, np.broadcast_to(up_world, R.shape[:-1]))
+    d_rotation = hat(up_sensor)
+    return up_sensor, np.concatenate([d_rotation, np.zeros_like(d_rotation)], axis=-1)

@@ -1,0 +1,148 @@
+"""The rig description (data/rig.toml) as typed, read-only objects.
+
+Every physical constant magfg uses — workspace, EPMs, sensor ranges, noise, the paper's
+EKF covariances, error budgets — is read from that file; code holds no copies.
+"""
+
+import tomllib
+from dataclasses import dataclass
+from functools import lru_cache
+from importlib import resources
+from pathlib import Path
+
+import numpy as np
+
+
+@dataclass(frozen=True)
+class EPMMotionLimits:
+    """Bounds on a random EPM path (an arm at 30 % speed)."""
+
+    max_speed: float  # m/s
+    max_acceleration: float  # m/s²
+    max_angular_speed: float  # rad/s
+    max_angular_acceleration: float  # rad/s²
+
+
+@dataclass(frozen=True)
+class EPMSpec:
+    """External permanent magnets: moment, size and the planes they move on."""
+
+    moment: float  # A·m²
+    diameter: float  # m
+    length: float  # m
+    plane_offset: float  # m outside the workspace face
+    plane_half_side: float  # m
+    faces: np.ndarray  # (6, 3) outward face normals, world frame, EPM j uses faces[j - 1]
+    motion: EPMMotionLimits
+
+
+@dataclass(frozen=True)
+class IMUSpec:
+    part: str
+    accel_range: float  # m/s²
+    accel_lsb: float  # m/s² per LSB
+    accel_noise: float  # m/s² standard deviation
+    gyro_range: float  # rad/s
+    gyro_lsb: float  # rad/s per LSB
+    gyro_noise: float  # rad/s standard deviation
+
+
+@dataclass(frozen=True)
+class MagnetometerSpec:
+    part: str
+    range: float  # T
+    lsb: float  # T per LSB
+    noise: float  # T standard deviation
+
+
+@dataclass(frozen=True)
+class EKFParams:
+    """The paper's Table I, by name (variances, SI units)."""
+
+    p0_position: float
+    p0_orientation: float
+    qn_position: float
+    qn_orientation: float
+    r_field_norm: float
+    r_field: np.ndarray  # (3,) sensor x, y, z
+    r_gravity: float
+
+
+@dataclass(frozen=True)
+class ErrorBudget:
+    """Standard deviations of fixed errors the estimator does not model (see rig.toml)."""
+
+    name: str
+    epm_position: float  # m
+    epm_axis: float  # rad
+    moment_spread: float  # relative
+    hall_gain: float  # relative
+    hall_offset: float  # T
+    hall_misalignment: float  # rad
+    accel_bias: float  # m/s²
+
+
+@dataclass(frozen=True)
+class Rig:
+    workspace_side: float  # m, cube centred on the world origin
+    epm: EPMSpec
+    rate: float  # Hz
+    block: int  # samples per EKF update
+    gravity_world: np.ndarray  # (3,) m/s², world frame
+    imu: IMUSpec
+    magnetometer: MagnetometerSpec
+    ekf: EKFParams
+    error_budgets: dict  # name -> ErrorBudget
+
+    @property
+    def up_world(self):
+        """Unit up direction (3,), world frame: −g/|g|."""
+        return -self.gravity_world / np.linalg.norm(self.gravity_world)
+
+    def error_budget(self, name):
+        try:
+            return self.error_budgets[name]
+        except KeyError:
+            raise ValueError(
+                f"unknown error budget {name!r}; rig.toml defines {sorted(self.error_budgets)}"
+            ) from None
+
+
+def _read_rig(text):
+    raw = tomllib.loads(text)
+    e = raw["epm"]
+    epm = EPMSpec(
+        moment=e["moment"],
+        diameter=e["diameter"],
+        length=e["length"],
+        plane_offset=e["plane_offset"],
+        plane_half_side=e["plane_half_side"],
+        faces=np.array(e["faces"], dtype=float),
+        motion=EPMMotionLimits(**e["motion"]),
+    )
+    imu = {k: v for k, v in raw["imu"].items()}
+    ekf = dict(raw["ekf"])
+    ekf["r_field"] = np.array(ekf["r_field"], dtype=float)
+    return Rig(
+        workspace_side=raw["workspace"]["side"],
+        epm=epm,
+        rate=raw["sampling"]["rate"],
+        block=raw["sampling"]["block"],
+        gravity_world=np.array(raw["gravity"]["world"], dtype=float),
+        imu=IMUSpec(**imu),
+        magnetometer=MagnetometerSpec(**raw["magnetometer"]),
+        ekf=EKFParams(**ekf),
+        error_budgets={name: ErrorBudget(name=name, **v) for name, v in raw["errors"].items()},
+    )
+
+
+def rig_file():
+    """Path of the rig description shipped with the package."""
+    return Path(str(resources.files("magfg.data") / "rig.toml"))
+
+
+@lru_cache(maxsize=None)
+def load_rig(path=None):
+    """Read a rig description; the shipped data/rig.toml by default."""
+    path = Path(path) if path is not None else rig_file()
+    return _read_rig(path.read_text())
