@@ -48,24 +48,24 @@ def so3_exp(w):
 def so3_log(R):
     """Rotation vectors (..., 3) in rad of rotation matrices R (..., 3, 3); angle in [0, π]."""
     R = np.asarray(R, dtype=float)
-    cos_theta = np.clip((np.trace(R, axis1=-2, axis2=-1) - 1.0) / 2.0, -1.0, 1.0)
-    theta = np.arccos(cos_theta)
+    cos_theta = (np.trace(R, axis1=-2, axis2=-1) - 1.0) / 2.0
     vee = np.stack(
         [R[..., 2, 1] - R[..., 1, 2], R[..., 0, 2] - R[..., 2, 0], R[..., 1, 0] - R[..., 0, 1]],
         axis=-1,
     )
-    sin_theta = np.sin(theta)
-    near_pi = theta > np.pi - 1e-4
+    sin_theta = np.linalg.norm(vee, axis=-1) / 2.0
+    theta = np.arctan2(sin_theta, cos_theta)
     small = theta < _SMALL_ANGLE
-    scale = np.where(small | near_pi, 0.5, theta / (2.0 * np.where(small | near_pi, 1.0, sin_theta)))
-    w = scale[..., None] * vee
+    near_pi = theta > np.pi - 1e-3
+    safe_sin = np.where(small | near_pi, 1.0, sin_theta)
+    w = np.where(small, 0.5, theta / (2.0 * safe_sin))[..., None] * vee
     if np.any(near_pi):
-        # Near π the antisymmetric part vanishes; take the axis from R + I instead.
-        B = (R + np.eye(3)) / 2.0
-        diag = np.diagonal(B, axis1=-2, axis2=-1)
-        k = np.argmax(diag, axis=-1)
-        col = np.take_along_axis(B, k[..., None, None].repeat(3, axis=-1), axis=-2)[..., 0, :]
-        axis = col / np.linalg.norm(col, axis=-1, keepdims=True)
+        # Near π, sin θ is tiny; the axis a comes from (sym(R) − cos θ I) / (1 − cos θ) = a aᵀ.
+        sym = 0.5 * (R + np.swapaxes(R, -1, -2)) - cos_theta[..., None, None] * np.eye(3)
+        outer = sym / (1.0 - cos_theta)[..., None, None]
+        k = np.argmax(np.diagonal(outer, axis1=-2, axis2=-1), axis=-1)
+        column = np.take_along_axis(outer, k[..., None, None], axis=-1)[..., 0]
+        axis = column / np.linalg.norm(column, axis=-1, keepdims=True)
         sign = np.where(np.sum(axis * vee, axis=-1) < 0.0, -1.0, 1.0)
         w = np.where(near_pi[..., None], (sign * theta)[..., None] * axis, w)
     return w

@@ -1,0 +1,62 @@
+"""One synchronized 50 Hz sample, and the interface of online estimators."""
+
+from dataclasses import dataclass, field
+from typing import Protocol
+
+import numpy as np
+
+from magfg.estimate import Estimate
+
+
+@dataclass
+class Sample:
+    """Sensor readings and EPM poses at one instant.
+
+    accel: (3,) m/s², sensor frame, specific force (+9.81 along world up at rest).
+    mag: (3,) T, sensor frame. epm_position: (m, 3) m, world. epm_axis: (m, 3) unit
+    magnetisation axes, world. Saturated readings are flagged, not clipped silently.
+    """
+
+    t: float  # s
+    accel: np.ndarray
+    mag: np.ndarray
+    epm_position: np.ndarray
+    epm_axis: np.ndarray
+    gyro: np.ndarray | None = None  # (3,) rad/s, sensor frame
+    mag_saturated: bool = False
+    accel_saturated: bool = False
+
+
+@dataclass
+class SampleAccount:
+    """What an estimator did with the samples it was given: used, or dropped by reason."""
+
+    received: int = 0
+    used: int = 0
+    dropped: dict = field(default_factory=dict)  # reason -> count of samples not used at all
+    degraded: dict = field(default_factory=dict)  # reason -> count of samples used in part
+
+    def drop(self, reason):
+        self.dropped[reason] = self.dropped.get(reason, 0) + 1
+
+    def degrade(self, reason):
+        self.degraded[reason] = self.degraded.get(reason, 0) + 1
+
+    @property
+    def dropped_total(self):
+        return sum(self.dropped.values())
+
+    def summary(self):
+        dropped = ", ".join(f"{n} {r}" for r, n in sorted(self.dropped.items())) or "none"
+        text = f"{self.received} samples received, {self.used} used, dropped: {dropped}"
+        if self.degraded:
+            text += "; used in part: " + ", ".join(f"{n} {r}" for r, n in sorted(self.degraded.items()))
+        return text
+
+
+class OnlineEstimator(Protocol):
+    """Takes samples one at a time; returns an estimate when a block completes."""
+
+    account: SampleAccount
+
+    def push(self, sample: Sample) -> Estimate | None: ...

@@ -1,0 +1,68 @@
+"""Simulated recordings: random EPM paths, a sensor pose and motion, the sensor model."""
+
+from dataclasses import asdict, dataclass, field
+
+import numpy as np
+from scipy.spatial.transform import Rotation
+
+from magfg.epm_paths import random_epm_paths
+from magfg.recording import Recording
+from magfg.rig import load_rig
+from magfg.sensor_model import draw_errors, read_sensors
+from magfg.sensor_motion import MotionSpec, random_pose, sensor_trajectory
+
+
+@dataclass(frozen=True)
+class SimulationSpec:
+    """Everything that defines a simulated recording; with ``seed`` it is deterministic."""
+
+    n_epms: int = 2
+    seconds: float = 20.0
+    rate: float | None = None  # Hz; None: the rig's sampling rate
+    seed: int = 0
+    motion: MotionSpec = field(default_factory=MotionSpec)
+    errors: str = "none"  # an error budget named in rig.toml
+    rotation: np.ndarray | None = None  # (3, 3) world from sensor; None: random
+    position: np.ndarray | None = None  # (3,) m, world; None: random in the workspace
+
+
+def simulate(spec, rig=None):
+    """Simulate one recording (with truth) according to ``spec``."""
+    rig = rig or load_rig()
+    rate = spec.rate or rig.rate
+    n = int(round(spec.seconds * rate))
+    if n < 1:
+        raise ValueError(f"{spec.seconds} s at {rate} Hz is less than one sample")
+    rng = np.random.default_rng(spec.seed)
+    t = np.arange(n) / rate
+    epm_position, epm_axis = random_epm_paths(rig, spec.n_epms, n, rate, rng)
+    rotation0, position0 = random_pose(rig, rng)
+    if spec.rotation is not None:
+        rotation0 = np.asarray(spec.rotation, dtype=float)
+    if spec.position is not None:
+        position0 = np.asarray(spec.position, dtype=float)
+    rotation, position = sensor_trajectory(t, rotation0, position0, spec.motion, rng)
+    epm_moment = np.full(spec.n_epms, rig.epm.moment)
+    errors = draw_errors(rig.error_budget(spec.errors), spec.n_epms, rng)
+    readings = read_sensors(rig, rotation, position, epm_position, epm_axis, epm_moment, errors, rng)
+    attrs = {
+        "source": "magfg simulate",
+        "seed": spec.seed,
+        "motion": spec.motion.kind,
+        "errors": spec.errors,
+        "motion_parameters": str({k: v for k, v in asdict(spec.motion).items() if k != "kind"}),
+    }
+    return Recording(
+        t=t,
+        accel=readings["accel"],
+        mag=readings["mag"],
+        epm_position=epm_position,
+        epm_axis=epm_axis,
+        epm_moment=epm_moment,
+        gravity=rig.gravity_world,
+        truth_position=position,
+        truth_orientation=Rotation.from_matrix(rotation).as_quat(scalar_first=True),
+        mag_saturated=readings["mag_saturated"],
+        accel_saturated=readings["accel_saturated"],
+        attrs=attrs,
+    )

@@ -1,0 +1,14 @@
+import numpy as np
+import pytest
+
+from magfg.rig import load_rig
+
+
+@pytest.fixture(scope="session")
+def rig():
+    return load_rig()
+
+
+@pytest.fixture
+def rng():
+    return np.random.default_rng(12345)
