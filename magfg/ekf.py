@@ -127,7 +127,7 @@ class PaperEKF:
     """
 
     def __init__(self, rig, epm_moment, block=None, rotation=None, position=None):
-        self.block = int(block or rig.block)
+        self.block = rig.block if block is None else int(block)
         if self.block < 1:
             raise ValueError(f"block must be at least 1 sample, got {self.block}")
         self.filter = BatchedEKF(rig, 1, epm_moment, rotation, position)

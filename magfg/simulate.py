@@ -50,8 +50,8 @@ def simulate(spec, rig=None):
         "seed": spec.seed,
         "motion": spec.motion.kind,
         "errors": spec.errors,
-        "motion_parameters": str({k: v for k, v in asdict(spec.motion).items() if k != "kind"}),
     }
+    attrs.update({f"motion_{k}": v for k, v in asdict(spec.motion).items() if k != "kind" and v is not None})
     return Recording(
         t=t,
         accel=readings["accel"],

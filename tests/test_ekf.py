@@ -1,0 +1,103 @@
+"""The paper's EKF: converges from T0 = I on well-conditioned data, keeps P symmetric
+positive definite, and its information-form update equals the paper's gain form."""
+
+import numpy as np
+import pytest
+
+from factors import field_in_sensor, field_norm, gravity_direction, se3_retract
+from factors.lie import so3_exp
+from magfg.ekf import BatchedEKF, PaperEKF, paper_covariances
+from magfg.evaluation import evaluate
+from magfg.simulate import SimulationSpec, simulate
+
+
+def run(rig, recording, **kwargs):
+    ekf = PaperEKF(rig, recording.epm_moment, **kwargs)
+    estimates = [e for s in recording.samples() if (e := ekf.push(s)) is not None]
+    return ekf, estimates
+
+
+@pytest.mark.parametrize("seed", range(6))
+def test_converges_from_identity_near_the_workspace_centre(rig, seed):
+    rng = np.random.default_rng(seed)
+    w = rng.normal(size=3)
+    rotation = so3_exp(np.radians(15.0) * w / np.linalg.norm(w))
+    recording = simulate(SimulationSpec(seconds=20, seed=seed, rotation=rotation,
+                                        position=rng.uniform(-0.02, 0.02, size=3)))
+    _, estimates = run(rig, recording)
+    evaluation = evaluate(recording, estimates)
+    assert evaluation.position_error[-1] < 5e-4
+    assert evaluation.angle_error_deg[-1] < 0.2
+    assert 0 < evaluation.settled_step <= 10
+
+
+def test_covariance_stays_symmetric_positive_definite_and_position_shrinks(rig):
+    recording = simulate(SimulationSpec(seconds=30, seed=4))
+    ekf = PaperEKF(rig, recording.epm_moment)
+    p0, _ = paper_covariances(rig.ekf)
+    for sample in recording.samples():
+        estimate = ekf.push(sample)
+        if estimate is None:
+            continue
+        P = estimate.covariance
+        np.testing.assert_array_equal(P, P.T)
+        assert np.linalg.eigvalsh(P).min() > 0
+    # Position information accumulates; orientation stays near the paper's large Qn (1e-3 rad²/step).
+    assert np.trace(P[3:, 3:]) < 0.05 * np.trace(p0[3:, 3:])
+
+
+def paper_gain_update(rig, R, p, P, accel, mag, epm_position, epm_axis, moment):
+    """One update exactly as the paper writes it: S = HPHᵀ + R, K = PHᵀS⁻¹, P̄ = P − KSKᵀ."""
+    _, Q = paper_covariances(rig.ekf)
+    P = P + Q
+    norm, J_norm = field_norm(R, p, epm_position, epm_axis, moment)
+    field, J_field = field_in_sensor(R, p, epm_position, epm_axis, moment)
+    up, J_up = gravity_direction(R, rig.up_world)
+    g = accel.mean(axis=0)
+    y = np.concatenate([np.linalg.norm(mag, axis=1), mag.ravel(), g / np.linalg.norm(g)])
+    h = np.concatenate([norm, field.ravel(), up])
+    H = np.concatenate([J_norm.reshape(-1, 6), J_field.reshape(-1, 6), J_up])
+    n = len(mag)
+    Rn = np.diag([rig.ekf.r_field_norm] * n + list(rig.ekf.r_field) * n + [rig.ekf.r_gravity] * 3)
+    S = H @ P @ H.T + Rn
+    K = P @ H.T @ np.linalg.inv(S)
+    R_new, p_new = se3_retract(R, p, K @ (y - h))
+    return R_new, p_new, P - K @ S @ K.T
+
+
+def test_information_form_equals_the_papers_gain_form(rig):
+    recording = simulate(SimulationSpec(seconds=2, seed=6))
+    n = rig.block
+    ekf = BatchedEKF(rig, 1, recording.epm_moment)
+    R, p = np.eye(3), np.zeros(3)
+    P = paper_covariances(rig.ekf)[0]
+    for k in range(3):
+        block = slice(k * n, (k + 1) * n)
+        args = (recording.accel[block], recording.mag[block], recording.epm_position[block], recording.epm_axis[block])
+        ekf.update(args[0][None], args[1][None], args[2], args[3])
+        R, p, P = paper_gain_update(rig, R, p, P, *args, recording.epm_moment)
+        np.testing.assert_allclose(ekf.rotation[0], R, atol=1e-9)
+        np.testing.assert_allclose(ekf.position[0], p, atol=1e-9)
+        np.testing.assert_allclose(ekf.covariance[0], P, rtol=1e-5, atol=1e-14)
+
+
+def test_saturated_samples_are_left_out_and_counted(rig):
+    recording = simulate(SimulationSpec(seconds=2, seed=1))
+    recording.mag_saturated[[3, 4, 50]] = True
+    clean = simulate(SimulationSpec(seconds=2, seed=1))
+    ekf, estimates = run(rig, recording)
+    assert ekf.account.dropped == {"magnetometer saturated": 3}
+    assert ekf.account.used == recording.n_samples - 3
+    _, reference = run(rig, clean)
+    assert not np.allclose(estimates[0].position, reference[0].position)  # sample 3 really was left out
+    np.testing.assert_allclose(estimates[0].t, reference[0].t)
+
+
+def test_block_size_sets_the_update_rate(rig):
+    recording = simulate(SimulationSpec(seconds=2, seed=1))
+    for block in (1, 5, 20):
+        _, estimates = run(rig, recording, block=block)
+        assert len(estimates) == recording.n_samples // block
+        np.testing.assert_allclose([e.t for e in estimates], recording.t[block - 1::block][: len(estimates)])
+    with pytest.raises(ValueError, match="block"):
+        PaperEKF(rig, recording.epm_moment, block=0)
