@@ -23,16 +23,16 @@ def dipole_field_world(r, moment_vector):
     """
     r = np.asarray(r, dtype=float)
     m = np.asarray(moment_vector, dtype=float)
-    dist = np.linalg.norm(r, axis=-1)
-    if np.any(dist < SINGULAR_DISTANCE):
-        closest = float(np.min(dist))
+    dist2 = np.einsum("...i,...i->...", r, r)
+    if dist2.min() < SINGULAR_DISTANCE**2:
+        closest = float(np.sqrt(dist2.min()))
         raise SingularFieldError(
             f"field requested {closest:.3g} m from a dipole centre (< {SINGULAR_DISTANCE} m): "
             "the point-dipole model is singular there"
         )
-    inv_d2 = 1.0 / dist**2
-    inv_d3 = inv_d2 / dist
-    r_dot_m = np.sum(r * m, axis=-1)
+    inv_d2 = 1.0 / dist2
+    inv_d3 = inv_d2 * np.sqrt(inv_d2)
+    r_dot_m = np.einsum("...i,...i->...", r, m)
     field = MU0_OVER_4PI * inv_d3[..., None] * (3.0 * (r_dot_m * inv_d2)[..., None] * r - m)
     k5 = (3.0 * MU0_OVER_4PI * inv_d3 * inv_d2)[..., None, None]
     outer_rm = r[..., :, None] * m[..., None, :]

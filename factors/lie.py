@@ -13,26 +13,24 @@ _SMALL_ANGLE = 1e-8  # rad; below this, second-order Taylor expansions are exact
 def hat(w):
     """Skew-symmetric matrices [w]× of shape (..., 3, 3) from vectors w of shape (..., 3)."""
     w = np.asarray(w, dtype=float)
-    zero = np.zeros(w.shape[:-1])
-    wx, wy, wz = w[..., 0], w[..., 1], w[..., 2]
-    return np.stack(
-        [
-            np.stack([zero, -wz, wy], axis=-1),
-            np.stack([wz, zero, -wx], axis=-1),
-            np.stack([-wy, wx, zero], axis=-1),
-        ],
-        axis=-2,
-    )
+    W = np.zeros(w.shape[:-1] + (3, 3))
+    W[..., 0, 1], W[..., 0, 2] = -w[..., 2], w[..., 1]
+    W[..., 1, 0], W[..., 1, 2] = w[..., 2], -w[..., 0]
+    W[..., 2, 0], W[..., 2, 1] = -w[..., 1], w[..., 0]
+    return W
 
 
 def _rodrigues_coefficients(theta):
     """Return a = sin θ / θ, b = (1 − cos θ) / θ², c = (θ − sin θ) / θ³, safe at θ → 0."""
     small = theta < _SMALL_ANGLE
     t = np.where(small, 1.0, theta)
-    t2 = t * t
-    a = np.where(small, 1.0 - theta**2 / 6.0, np.sin(t) / t)
-    b = np.where(small, 0.5 - theta**2 / 24.0, (1.0 - np.cos(t)) / t2)
-    c = np.where(small, 1.0 / 6.0 - theta**2 / 120.0, (t - np.sin(t)) / (t2 * t))
+    sin, cos, t2 = np.sin(t), np.cos(t), t * t
+    a, b, c = sin / t, (1.0 - cos) / t2, (t - sin) / (t2 * t)
+    if small.any():
+        theta2 = theta**2
+        a = np.where(small, 1.0 - theta2 / 6.0, a)
+        b = np.where(small, 0.5 - theta2 / 24.0, b)
+        c = np.where(small, 1.0 / 6.0 - theta2 / 120.0, c)
     return a, b, c
 
 
@@ -79,10 +77,9 @@ def se3_retract(R, p, xi):
     """
     xi = np.asarray(xi, dtype=float)
     w, v = xi[..., :3], xi[..., 3:]
-    theta = np.linalg.norm(w, axis=-1)
-    _, b, c = _rodrigues_coefficients(theta)
+    a, b, c = _rodrigues_coefficients(np.sqrt(np.einsum("...i,...i->...", w, w)))
     W = hat(w)
-    left_jacobian = np.eye(3) + b[..., None, None] * W + c[..., None, None] * (W @ W)
-    R_new = R @ so3_exp(w)
-    p_new = p + np.einsum("...ij,...j->...i", R, np.einsum("...ij,...j->...i", left_jacobian, v))
-    return R_new, p_new
+    W2 = W @ W
+    exp_w = np.eye(3) + a[..., None, None] * W + b[..., None, None] * W2
+    left_jacobian = np.eye(3) + b[..., None, None] * W + c[..., None, None] * W2
+    return R @ exp_w, p + (R @ (left_jacobian @ v[..., None]))[..., 0]

@@ -61,48 +61,37 @@ class BatchedEKF:
         mag_valid = np.ones((n_poses, n), dtype=bool) if mag_valid is None else mag_valid
         accel_valid = np.ones((n_poses, n), dtype=bool) if accel_valid is None else accel_valid
         active = ~self.diverged
-        position = np.where(active[:, None], self.position, 0.0)
         R = self.rotation
-        field_world, gradient_world = summed_field_world(
-            position[:, None, :], epm_position, epm_axis, self.epm_moment
-        )
-        field_sensor = np.einsum("pji,pnj->pni", R, field_world)
-        norm = np.linalg.norm(field_world, axis=-1)
-        # Jacobians (rows of H) with respect to [ω, v]: see factors.models.
-        grad_in_sensor = np.einsum("pji,pnjk,pkl->pnil", R, gradient_world, R)
-        unit_sensor = field_sensor / norm[..., None]
-        h_norm_v = np.einsum("pni,pnik->pnk", unit_sensor, grad_in_sensor)
-        h_field_w = hat(field_sensor)
-        up_sensor = np.einsum("pji,j->pi", R, self.up_world)
+        Rt = np.swapaxes(R, -1, -2)
+        position = np.where(active[:, None], self.position, 0.0)
+        field_world, gradient_world = summed_field_world(position[:, None, :], epm_position, epm_axis, self.epm_moment)
+        norm = np.sqrt(np.einsum("pni,pni->pn", field_world, field_world))
+        field_sensor = (Rt[:, None] @ field_world[..., None])[..., 0]  # (P, n, 3)
+        up_sensor = Rt @ self.up_world  # (P, 3)
+        # Rows of H with respect to [ω, v] (see factors.models), stacked as the paper's h.
+        grad_in_sensor = Rt[:, None] @ gradient_world @ R[:, None]  # (P, n, 3, 3)
+        h_norm = np.zeros((n_poses, n, 6))
+        h_norm[..., 3:] = (field_sensor[..., None, :] @ grad_in_sensor)[..., 0, :] / norm[..., None]
+        h_field = np.concatenate([hat(field_sensor), grad_in_sensor], axis=-1).reshape(n_poses, 3 * n, 6)
+        h_gravity = np.concatenate([hat(up_sensor), np.zeros((n_poses, 3, 3))], axis=-1)
+        H = np.concatenate([h_norm, h_field, h_gravity], axis=1)  # (P, 4n + 3, 6)
 
-        accel_mean = np.einsum("pn,pni->pi", accel_valid, accel)
-        accel_norm = np.linalg.norm(accel_mean, axis=-1)
+        accel_sum = (accel_valid[:, None, :] @ accel)[:, 0]  # (P, 3)
+        accel_norm = np.sqrt(np.einsum("pi,pi->p", accel_sum, accel_sum))
         gravity_ok = accel_valid.any(axis=1) & (accel_norm > 0)
-        gravity_measured = accel_mean / np.where(gravity_ok, accel_norm, 1.0)[:, None]
-
-        w_norm = mag_valid / self._r_norm  # (P, n)
-        w_field = mag_valid[..., None] / self._r_field  # (P, n, 3)
-        w_gravity = gravity_ok[:, None] / self._r_gravity  # (P, 1)
-
-        innov_norm = np.linalg.norm(mag, axis=-1) - norm
-        innov_field = mag - field_sensor
-        innov_gravity = gravity_measured - up_sensor
-        # Information matrix Hᵀ W H and vector Hᵀ W ỹ, block by block.
-        info = np.zeros((n_poses, 6, 6))
-        vec = np.zeros((n_poses, 6))
-        info[:, 3:, 3:] += np.einsum("pn,pni,pnj->pij", w_norm, h_norm_v, h_norm_v)
-        vec[:, 3:] += np.einsum("pn,pni,pn->pi", w_norm, h_norm_v, innov_norm)
-        h_field = np.concatenate([h_field_w, grad_in_sensor], axis=-1)  # (P, n, 3, 6)
-        info += np.einsum("pnr,pnri,pnrj->pij", w_field, h_field, h_field)
-        vec += np.einsum("pnr,pnri,pnr->pi", w_field, h_field, innov_field)
-        h_gravity_w = hat(up_sensor)
-        info[:, :3, :3] += w_gravity[:, :, None] * np.einsum("pri,prj->pij", h_gravity_w, h_gravity_w)
-        vec[:, :3] += w_gravity * np.einsum("pri,pr->pi", h_gravity_w, innov_gravity)
-
+        gravity_measured = accel_sum / np.where(gravity_ok, accel_norm, 1.0)[:, None]
+        innovation = np.concatenate(
+            [np.sqrt(np.einsum("pni,pni->pn", mag, mag)) - norm, (mag - field_sensor).reshape(n_poses, 3 * n),
+             gravity_measured - up_sensor], axis=1)
+        weight = np.concatenate(
+            [mag_valid / self._r_norm, (mag_valid[..., None] / self._r_field).reshape(n_poses, 3 * n),
+             np.repeat(gravity_ok[:, None] / self._r_gravity, 3, axis=1)], axis=1)
+        HtW = np.swapaxes(H * weight[..., None], -1, -2)  # Hᵀ R⁻¹ (rows left out have zero weight)
         predicted = self.covariance + self.process_noise
-        posterior = np.linalg.inv(np.linalg.inv(predicted) + info)
+        # (P⁻¹ + HᵀR⁻¹H)⁻¹ = P (I + HᵀR⁻¹H P)⁻¹: one 6 × 6 inverse per pose.
+        posterior = predicted @ np.linalg.inv(np.eye(6) + HtW @ H @ predicted)
         posterior = 0.5 * (posterior + np.swapaxes(posterior, -1, -2))
-        step = np.einsum("pij,pj->pi", posterior, vec)  # K ỹ
+        step = (posterior @ (HtW @ innovation[..., None]))[..., 0]  # K ỹ
         new_rotation, new_position = se3_retract(R, self.position, step)
         self.rotation = np.where(active[:, None, None], new_rotation, self.rotation)
         self.position = np.where(active[:, None], new_position, self.position)
@@ -110,12 +99,13 @@ class BatchedEKF:
         self._mark_diverged(epm_position)
 
     def _mark_diverged(self, epm_position):
-        far = np.linalg.norm(self.position, axis=-1) > DIVERGENCE_RADIUS
-        epm_last = epm_position[..., -1, :, :]
-        distance = np.linalg.norm(self.position[:, None, :] - epm_last, axis=-1)
-        near_epm = np.min(distance, axis=-1) < MIN_EPM_DISTANCE
-        bad = ~np.all(np.isfinite(self.position), axis=-1) | ~np.all(np.isfinite(self.rotation), axis=(-1, -2))
-        self.diverged |= far | near_epm | bad
+        position = self.position
+        offsets = position[:, None, :] - epm_position[..., -1, :, :]
+        near_epm = np.einsum("pmi,pmi->pm", offsets, offsets).min(axis=-1) < MIN_EPM_DISTANCE**2
+        far = np.einsum("pi,pi->p", position, position) > DIVERGENCE_RADIUS**2
+        # NaN fails every comparison, so a non-finite pose is caught by "not within bounds".
+        finite = np.isfinite(position.sum(axis=-1) + self.rotation.sum(axis=(-1, -2)))
+        self.diverged |= far | near_epm | ~finite
 
 
 class PaperEKF:
