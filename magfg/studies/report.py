@@ -1,0 +1,69 @@
+"""What every study writes into its output directory: summary.json, PNG figures, report.md.
+
+Figures use matplotlib's object-oriented API (``matplotlib.figure.Figure``, Agg canvas),
+so nothing here touches pyplot's global state or needs a display.
+"""
+
+import json
+from pathlib import Path
+
+import numpy as np
+from matplotlib.figure import Figure
+
+PAPER = "da Veiga et al., RA-L"
+PAPER_STYLE = {"color": "black", "linestyle": ":", "linewidth": 1.2}  # marks the paper's value on figures
+
+
+def _plain(value):
+    """numpy scalars and arrays as JSON-friendly Python values."""
+    if isinstance(value, np.ndarray):
+        return value.tolist()
+    if isinstance(value, np.generic):
+        return value.item()
+    raise TypeError(f"cannot write {type(value).__name__} to JSON")
+
+
+def figure(rows=1, columns=1, width=6.4, height=4.2, **kwargs):
+    """A new Agg figure and its axes (squeezed like pyplot's subplots)."""
+    fig = Figure(figsize=(width, height), layout="constrained")
+    return fig, fig.subplots(rows, columns, **kwargs)
+
+
+class StudyOutput:
+    """One study's output directory."""
+
+    def __init__(self, out_dir):
+        self.dir = Path(out_dir)
+        self.dir.mkdir(parents=True, exist_ok=True)
+        self.figures = []
+
+    def save_figure(self, fig, name):
+        path = self.dir / f"{name}.png"
+        fig.savefig(path, dpi=130)
+        self.figures.append(path.name)
+        return path
+
+    def write_summary(self, summary):
+        path = self.dir / "summary.json"
+        path.write_text(json.dumps(summary, indent=2, default=_plain) + "\n")
+        return path
+
+    def write_report(self, title, comparison, sections):
+        """report.md: a 'claim | paper | ours | agrees?' table, then free Markdown sections."""
+        lines = [f"# {title}", "", f"Paper: {PAPER}. All units SI unless stated.", ""]
+        lines += ["| Claim | Paper | magfg | Agrees? |", "|---|---|---|---|"]
+        lines += [f"| {claim} | {paper} | {ours} | {verdict} |" for claim, paper, ours, verdict in comparison]
+        for heading, text in sections:
+            lines += ["", f"## {heading}", "", text.strip()]
+        lines += ["", "## Figures", ""] + [f"![{name}]({name})" for name in self.figures]
+        path = self.dir / "report.md"
+        path.write_text("\n".join(lines) + "\n")
+        return path
+
+
+def yes_no(ok):
+    return "yes" if ok else "**no**"
+
+
+def percent(fraction):
+    return f"{100.0 * fraction:.1f} %"

@@ -1,0 +1,141 @@
+"""Estimators over a ``Scenario``: the batched paper EKF, and the fixed-lag smoother if present.
+
+``run_ekf`` advances one ``magfg.ekf.BatchedEKF`` for all P sensors of a scenario, block
+by block (no loop over poses). Filters the EKF marks diverged are frozen by the EKF
+itself; the run drops them from the batch (they would only be recomputed unchanged) and
+keeps scoring their frozen estimates, so the result is the same with or without it.
+``run_smoother`` pushes one sensor's samples through ``magfg.smoother.FixedLagLocalizer``.
+Both return ``Traces``: per-step errors against the truth at the step's last sample.
+"""
+
+import importlib
+from dataclasses import dataclass
+
+import numpy as np
+
+from magfg.ekf import BatchedEKF
+from magfg.metrics import (
+    CONVERGED_AXIS_ERROR,
+    CONVERGED_TRACE_ERROR,
+    convergence_step,
+    position_error,
+    trace_error,
+)
+
+
+@dataclass
+class Traces:
+    """Errors of P estimators over K steps, and the paper's convergence steps.
+
+    position_error (P, K) m and trace_error (P, K) (tr(I − R̂ᵀR)) as float32; position_ok /
+    rotation_ok (P, K): every axis within 5 mm / e_R < 0.1 at that step; diverged (P,):
+    the EKF gave the filter up (its estimate is frozen from then on).
+    """
+
+    position_error: np.ndarray
+    trace_error: np.ndarray
+    position_ok: np.ndarray
+    rotation_ok: np.ndarray
+    diverged: np.ndarray
+
+    @property
+    def n_steps(self):
+        return self.position_error.shape[-1]
+
+    def convergence(self):
+        """Steps k to convergence (−1: never) by the paper's criterion: both, position, orientation."""
+        return {
+            "both": convergence_step(self.position_ok & self.rotation_ok),
+            "position": convergence_step(self.position_ok),
+            "orientation": convergence_step(self.rotation_ok),
+        }
+
+    @staticmethod
+    def concatenate(traces):
+        return Traces(*(np.concatenate([getattr(t, name) for t in traces]) for name in Traces.__dataclass_fields__))
+
+
+class _Recorder:
+    """Fills ``Traces`` step by step from estimates of all P sensors."""
+
+    def __init__(self, n_poses, n_steps):
+        self.position_error = np.zeros((n_poses, n_steps), dtype=np.float32)
+        self.trace_error = np.zeros((n_poses, n_steps), dtype=np.float32)
+        self.position_ok = np.zeros((n_poses, n_steps), dtype=bool)
+        self.rotation_ok = np.zeros((n_poses, n_steps), dtype=bool)
+
+    def record(self, k, true_rotation, true_position, rotation, position):
+        self.position_error[:, k] = position_error(true_position, position)
+        e_R = trace_error(true_rotation, rotation)
+        self.trace_error[:, k] = e_R
+        self.position_ok[:, k] = np.all(np.abs(true_position - position) < CONVERGED_AXIS_ERROR, axis=-1)
+        self.rotation_ok[:, k] = e_R < CONVERGED_TRACE_ERROR
+
+    def traces(self, diverged):
+        return Traces(self.position_error, self.trace_error, self.position_ok, self.rotation_ok, diverged)
+
+
+def _keep(rig, ekf, keep):
+    """A BatchedEKF holding only the filters ``keep`` (bool) of ``ekf``, state unchanged."""
+    kept = BatchedEKF(rig, int(keep.sum()), ekf.epm_moment, ekf.rotation[keep], ekf.position[keep])
+    kept.covariance = ekf.covariance[keep]
+    return kept
+
+
+def run_ekf(rig, scenario, drop_diverged=True, keep_estimates=False):
+    """The paper's EKF from T0 = I on every sensor of ``scenario``; returns ``Traces``.
+
+    With ``keep_estimates`` also returns the estimates after each block, rotation
+    (P, K, 3, 3) and position (P, K, 3) m, world frame.
+    """
+    n_poses, n_blocks = scenario.n_poses, scenario.n_blocks
+    rng = np.random.default_rng(scenario.noise_seed)
+    ekf = BatchedEKF(rig, n_poses, scenario.epm_moment)
+    rows = np.arange(n_poses)  # the sensors ``ekf`` holds, in its order
+    rotation, position = ekf.rotation.copy(), ekf.position.copy()  # estimates of all P sensors
+    diverged = np.zeros(n_poses, dtype=bool)
+    recorder = _Recorder(n_poses, n_blocks)
+    if keep_estimates:
+        kept_rotation = np.zeros((n_poses, n_blocks, 3, 3))
+        kept_position = np.zeros((n_poses, n_blocks, 3))
+    for k in range(n_blocks):
+        s = scenario.block_slice(k)
+        if len(rows):
+            readings = scenario.block_readings(rig, k, rng, rows=None if len(rows) == n_poses else rows)
+            ekf.update(readings["accel"], readings["mag"], scenario.epm_position[s], scenario.epm_axis[s],
+                       mag_valid=~readings["mag_saturated"], accel_valid=~readings["accel_saturated"])
+            rotation[rows], position[rows] = ekf.rotation, ekf.position
+            diverged[rows] = ekf.diverged
+        recorder.record(k, *scenario.truth(s.stop - 1), rotation, position)
+        if keep_estimates:
+            kept_rotation[:, k], kept_position[:, k] = rotation, position
+        if drop_diverged and ekf.diverged.any():
+            rows = rows[~ekf.diverged]
+            ekf = _keep(rig, ekf, ~ekf.diverged)
+    traces = recorder.traces(diverged)
+    return (traces, kept_rotation, kept_position) if keep_estimates else traces
+
+
+def smoother_class():
+    """``magfg.smoother.FixedLagLocalizer`` if that module imports, else None."""
+    try:
+        return importlib.import_module("magfg.smoother").FixedLagLocalizer
+    except ImportError:
+        return None
+
+
+def run_smoother(rig, scenario, pose, lag):
+    """The fixed-lag smoother (``lag`` s) on sensor ``pose`` of ``scenario``; ``Traces`` of one row.
+
+    Each estimate it returns is scored against the truth at the last sample pushed.
+    """
+    localizer = smoother_class()(rig, scenario.epm_moment, block=scenario.block, lag=lag)
+    estimates = [(index, estimate) for index, estimate in
+                 ((i, localizer.push(sample)) for i, sample in enumerate(scenario.samples(rig, pose)))
+                 if estimate is not None]
+    recorder = _Recorder(1, len(estimates))
+    for k, (index, estimate) in enumerate(estimates):
+        true_rotation, true_position = scenario.truth(index)
+        recorder.record(k, true_rotation[pose:pose + 1], true_position[pose:pose + 1],
+                        estimate.rotation[None], estimate.position[None])
+    return recorder.traces(np.zeros(1, dtype=bool))
