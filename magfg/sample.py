@@ -36,6 +36,16 @@ class SampleAccount:
     dropped: dict = field(default_factory=dict)  # reason -> count of samples not used at all
     degraded: dict = field(default_factory=dict)  # reason -> count of samples used in part
 
+    def record(self, sample):
+        """Count a sample as received and, by its saturation flags, used or dropped."""
+        self.received += 1
+        if sample.mag_saturated:
+            self.drop("magnetometer saturated")
+            return
+        self.used += 1
+        if sample.accel_saturated:
+            self.degrade("accelerometer saturated (field used, gravity not)")
+
     def drop(self, reason):
         self.dropped[reason] = self.dropped.get(reason, 0) + 1
 

@@ -1,0 +1,128 @@
+"""The measurement models as ``gtsam.CustomFactor``s on one Pose3 (world from sensor).
+
+Errors are prediction − measurement, in the sensor frame; Jacobians come from
+``factors.models`` and are with respect to GTSAM's Pose3 tangent [ω, v] (right
+perturbation), exactly the convention of those models. GTSAM 4.3 crashes or silently
+accepts a Jacobian of the wrong shape, so every Jacobian passes ``_fill_jacobian``,
+which checks shape and finiteness before handing it over.
+
+- ``field_factor``: one EPM configuration, 3 rows (T).
+- ``field_norm_factor``: one EPM configuration, 1 row (T); position only.
+- ``stacked_block_factor``: all n configurations of a block in one vectorized callback,
+  rows [norm_1 … norm_n (optional), field_1 … field_n]; it linearizes identically to the
+  per-configuration factors (with Gaussian noise) at about 1/n of the Python overhead.
+- ``gravity_factor``: the unit up direction, 3 rows (dimensionless).
+"""
+
+import gtsam
+import numpy as np
+
+from factors.models import field_in_sensor, field_norm, gravity_direction
+
+
+def _fill_jacobian(H, J, rows):
+    """Hand a (rows, 6) Jacobian to GTSAM after checking it; refuse anything else."""
+    J = np.ascontiguousarray(J, dtype=float)
+    if J.shape != (rows, 6):
+        raise ValueError(f"factor Jacobian has shape {J.shape}, expected ({rows}, 6)")
+    if not np.all(np.isfinite(J)):
+        raise ValueError("factor Jacobian is not finite")
+    H[0] = J
+
+
+def noise_model(sigmas, robust=None, robust_threshold=1.345):
+    """Diagonal Gaussian noise with ``sigmas`` (per row), optionally under a robust loss.
+
+    robust: None, "huber" or "cauchy"; the threshold is in whitened units (σ).
+    """
+    base = gtsam.noiseModel.Diagonal.Sigmas(np.asarray(sigmas, dtype=float))
+    if robust is None:
+        return base
+    estimators = {"huber": gtsam.noiseModel.mEstimator.Huber, "cauchy": gtsam.noiseModel.mEstimator.Cauchy}
+    if robust not in estimators:
+        raise ValueError(f"unknown robust loss {robust!r}; choose huber or cauchy")
+    return gtsam.noiseModel.Robust.Create(estimators[robust].Create(robust_threshold), base)
+
+
+def _pose_arrays(values, key):
+    pose = values.atPose3(key)
+    return pose.rotation().matrix(), np.asarray(pose.translation())
+
+
+def field_factor(key, mag_sensor, epm_position, epm_axis, epm_moment, noise):
+    """Field of m EPMs in one configuration: mag_sensor (3,) T; epm_position (m, 3) m and
+    epm_axis (m, 3), world; epm_moment (m,) A·m²."""
+    measured = np.asarray(mag_sensor, dtype=float).copy()
+    epm = (np.asarray(epm_position, dtype=float).copy(), np.asarray(epm_axis, dtype=float).copy(),
+           np.asarray(epm_moment, dtype=float).copy())
+
+    def error(this, values, H):
+        R, p = _pose_arrays(values, this.keys()[0])
+        predicted, J = field_in_sensor(R, p, *epm)
+        if H is not None:
+            _fill_jacobian(H, J, 3)
+        return predicted - measured
+
+    return gtsam.CustomFactor(noise, [key], error)
+
+
+def field_norm_factor(key, norm_measured, epm_position, epm_axis, epm_moment, noise):
+    """|B| of one configuration, norm_measured in T; EPM arrays as in ``field_factor``."""
+    measured = float(norm_measured)
+    epm = (np.asarray(epm_position, dtype=float).copy(), np.asarray(epm_axis, dtype=float).copy(),
+           np.asarray(epm_moment, dtype=float).copy())
+
+    def error(this, values, H):
+        R, p = _pose_arrays(values, this.keys()[0])
+        predicted, J = field_norm(R, p, *epm)
+        if H is not None:
+            _fill_jacobian(H, J, 1)
+        return np.array([predicted - measured])
+
+    return gtsam.CustomFactor(noise, [key], error)
+
+
+def stacked_block_rows(n, with_norm):
+    """Number of rows of a stacked block factor."""
+    return 4 * n if with_norm else 3 * n
+
+
+def stacked_block_factor(key, mag_sensor, epm_position, epm_axis, epm_moment, noise, with_norm):
+    """All n configurations of a block: mag_sensor (n, 3) T, epm_position and epm_axis
+    (n, m, 3) world, epm_moment (m,). Rows: norms (if ``with_norm``) then fields."""
+    measured_field = np.asarray(mag_sensor, dtype=float).copy()
+    measured_norm = np.linalg.norm(measured_field, axis=-1)
+    epm = (np.asarray(epm_position, dtype=float).copy(), np.asarray(epm_axis, dtype=float).copy(),
+           np.asarray(epm_moment, dtype=float).copy())
+    n = len(measured_field)
+    rows = stacked_block_rows(n, with_norm)
+
+    def error(this, values, H):
+        R, p = _pose_arrays(values, this.keys()[0])
+        field, J_field = field_in_sensor(R, p, *epm)
+        residual = (field - measured_field).ravel()
+        J = J_field.reshape(3 * n, 6)
+        if with_norm:
+            norm, J_norm = field_norm(R, p, *epm)
+            residual = np.concatenate([norm - measured_norm, residual])
+            J = np.concatenate([J_norm.reshape(n, 6), J])
+        if H is not None:
+            _fill_jacobian(H, J, rows)
+        return residual
+
+    return gtsam.CustomFactor(noise, [key], error)
+
+
+def gravity_factor(key, up_measured_sensor, up_world, noise):
+    """Unit up direction measured in the sensor frame (accel / |accel|) against Rᵀ û."""
+    measured = np.asarray(up_measured_sensor, dtype=float).copy()
+    up_world = np.asarray(up_world, dtype=float).copy()
+
+    def error(this, values, H):
+        R, _ = _pose_arrays(values, this.keys()[0])
+        predicted, J = gravity_direction(R, up_world)
+        if H is not None:
+            _fill_jacobian(H, J, 3)
+        return predicted - measured
+
+    return gtsam.CustomFactor(noise, [key], error)

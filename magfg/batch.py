@@ -1,0 +1,77 @@
+"""Offline refinement: every block of a recording in one Levenberg–Marquardt solve.
+
+The pose chain is the smoother's (one key per block, random-walk between factors); a
+static recording may declare itself static, which tightens the chain until it is
+effectively one pose. The chain starts from a global fix on the first blocks (no prior),
+found by ``GlobalInitializer`` on a growing window until it succeeds.
+"""
+
+from dataclasses import dataclass
+
+import gtsam
+import numpy as np
+
+from magfg.blocks import blocks_of
+from magfg.estimate import Estimate
+from magfg.graph_factors import block_factors
+from magfg.initializer import GlobalInitializer
+from magfg.noise import graph_noise
+from magfg.sample import SampleAccount
+from magfg.smoother import motion_noise
+from magfg.solve import levenberg_marquardt
+
+STATIC_PROCESS_SCALE = 1e-6  # × Qn density for a recording declared static
+
+
+@dataclass
+class BatchResult:
+    estimates: list  # Estimate per block, smoothed over the whole recording
+    account: SampleAccount
+    init: object  # the InitResult of the fix
+    init_blocks: int  # blocks the fix needed
+    iterations: int
+    final_error: float  # 0.5 Σ whitened residual²
+
+
+def batch_refine(recording, rig, block=None, static=False, stacked=True, with_norm=False, robust=None,
+                 init_seconds=1.0, covariances=True, process_noise_scale=1.0, initializer=None):
+    """Smoothed pose and covariance for every block of ``recording``.
+
+    Raises ValueError naming the reason when no fix can be found in the whole recording.
+    """
+    block = rig.block if block is None else int(block)
+    account = SampleAccount()
+    blocks = blocks_of(recording, block, account)
+    if not blocks:
+        raise ValueError(f"the recording has {recording.n_samples} samples, fewer than one block of {block}")
+    initializer = initializer or GlobalInitializer(rig, recording.epm_moment)
+    noise = graph_noise(rig)
+    first = max(1, int(np.ceil(init_seconds * rig.rate / block)))
+    init = None
+    for count in range(first, len(blocks) + 1):
+        init = initializer.solve(blocks[max(0, count - 4 * first):count])
+        if init.ok:
+            break
+    if not init.ok:
+        raise ValueError(f"no pose fix anywhere in the recording: {init.reason}")
+    fix = gtsam.Pose3(gtsam.Rot3(init.rotation), init.position)
+    graph = gtsam.NonlinearFactorGraph()
+    values = gtsam.Values()
+    scale = process_noise_scale * (STATIC_PROCESS_SCALE if static else 1.0)
+    keys = [gtsam.symbol("x", i) for i in range(len(blocks))]
+    for i, (key, b) in enumerate(zip(keys, blocks)):
+        for factor in block_factors(key, b, recording.epm_moment, noise, rig.up_world, stacked, with_norm, robust):
+            graph.add(factor)
+        if i:
+            graph.add(gtsam.BetweenFactorPose3(keys[i - 1], key, gtsam.Pose3(),
+                                               motion_noise(noise, b.t - blocks[i - 1].t, scale)))
+        values.insert(key, fix)
+    solved = levenberg_marquardt(graph, values)
+    result = solved.values
+    marginals = gtsam.Marginals(solved.linearized, result) if covariances else None
+    estimates = []
+    for key, b in zip(keys, blocks):
+        pose = result.atPose3(key)
+        estimates.append(Estimate(t=b.t, rotation=pose.rotation().matrix(), position=np.asarray(pose.translation()),
+                                  covariance=marginals.marginalCovariance(key) if covariances else None))
+    return BatchResult(estimates, account, init, count, solved.iterations, solved.error)

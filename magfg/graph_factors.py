@@ -1,0 +1,41 @@
+"""The factors of one block of samples on one Pose3 key."""
+
+import numpy as np
+
+from factors.gtsam_factors import (
+    field_factor,
+    field_norm_factor,
+    gravity_factor,
+    noise_model,
+    stacked_block_factor,
+)
+
+
+def block_factors(key, block, epm_moment, noise, up_world, stacked=True, with_norm=False, robust=None):
+    """Factors of ``block`` (a ``magfg.blocks.Block``) on ``key``.
+
+    stacked: one vectorized factor for all configurations (else one per configuration);
+    with_norm: add the field-norm rows (the paper's h includes them; they repeat
+    information already in the field vector, so the statistically exact graph leaves them out);
+    robust: None, "huber" or "cauchy" on the magnetic rows.
+    """
+    factors = []
+    k = block.n_configurations
+    if k:
+        if stacked:
+            rows = ([noise.field_norm] * k if with_norm else []) + [noise.field] * (3 * k)
+            factors.append(stacked_block_factor(key, block.mag, block.epm_position, block.epm_axis, epm_moment,
+                                                noise_model(rows, robust), with_norm))
+        else:
+            field_noise = noise_model([noise.field] * 3, robust)
+            norm_noise = noise_model([noise.field_norm], robust)
+            for i in range(k):
+                if with_norm:
+                    factors.append(field_norm_factor(key, np.linalg.norm(block.mag[i]), block.epm_position[i],
+                                                     block.epm_axis[i], epm_moment, norm_noise))
+                factors.append(field_factor(key, block.mag[i], block.epm_position[i], block.epm_axis[i],
+                                            epm_moment, field_noise))
+    if block.accel_count:
+        sigma = noise.gravity / np.sqrt(block.accel_count)
+        factors.append(gravity_factor(key, block.up_sensor, up_world, noise_model([sigma] * 3)))
+    return factors

@@ -1,0 +1,147 @@
+"""Real-time localization: a GTSAM fixed-lag smoother over a chain of block poses.
+
+One Pose3 key per block of n samples (n = 1 allowed), the block's factors on it
+(``magfg.graph_factors``), and a between factor to the previous key for a random-walk
+motion model whose noise is given per second (default: the paper's Qn). Samples are
+pushed one at a time; when a block completes, the smoother is updated and the estimate
+of the newest key with its marginal covariance is returned — the real-time answer.
+
+No prior pose is needed: until the first fix, blocks are collected and handed to the
+``GlobalInitializer`` after each block. If tracking is lost (the newest blocks fit far
+worse than sensor noise allows, e.g. after a large unmodelled motion), the smoother
+restarts the search with the most recent blocks.
+"""
+
+from dataclasses import dataclass
+
+import gtsam
+import numpy as np
+
+from magfg.blocks import make_block
+from magfg.estimate import Estimate
+from magfg.graph_factors import block_factors
+from magfg.initializer import GlobalInitializer
+from magfg.noise import graph_noise
+from magfg.sample import SampleAccount
+
+
+@dataclass(frozen=True)
+class SmootherSettings:
+    lag: float = 2.0  # s of block keys kept in the smoother
+    stacked: bool = True  # one vectorized factor per block (else one per configuration)
+    with_norm: bool = False  # add the paper's field-norm rows
+    robust: str | None = None  # None, "huber" or "cauchy"
+    process_noise_scale: float = 1.0  # × the paper's Qn density
+    init_window: float = 4.0  # s of most recent blocks given to the initializer
+    lost_reduced_chi2: float = 1000.0  # a block fitting worse than this is an outlier ...
+    lost_after: int = 3  # ... and this many in a row mean the track is lost
+    relinearize_threshold: float = 1e-3  # rad / m, iSAM2
+
+
+def motion_noise(noise, dt, scale=1.0):
+    """Between-factor noise of a random walk over dt seconds, [ω, v] order."""
+    dt = max(dt, 1e-6)
+    sigmas = np.sqrt(scale * dt) * np.array([noise.rotation_per_sqrt_second] * 3 + [noise.position_per_sqrt_second] * 3)
+    return gtsam.noiseModel.Diagonal.Sigmas(sigmas)
+
+
+class FixedLagLocalizer:
+    """Online estimator (``magfg.sample.OnlineEstimator``) on a fixed-lag smoother."""
+
+    def __init__(self, rig, epm_moment, block=None, lag=None, settings=None, initializer=None):
+        self.rig = rig
+        self.epm_moment = np.asarray(epm_moment, dtype=float)
+        self.block = rig.block if block is None else int(block)
+        if self.block < 1:
+            raise ValueError(f"block must be at least 1 sample, got {self.block}")
+        settings = settings or SmootherSettings()
+        if lag is not None:
+            settings = SmootherSettings(**{**settings.__dict__, "lag": float(lag)})
+        if settings.lag <= 0:
+            raise ValueError(f"lag must be positive seconds, got {settings.lag}")
+        self.settings = settings
+        self.noise = graph_noise(rig)
+        self.initializer = initializer or GlobalInitializer(rig, self.epm_moment)
+        self.account = SampleAccount()
+        self.status = "searching"
+        self.last_init = None  # the latest InitResult
+        self.fixes = 0  # number of (re)initializations
+        self._samples = []
+        self._pending = []  # blocks waiting for a fix
+        self._reset_graph()
+
+    def _reset_graph(self):
+        params = gtsam.ISAM2Params()
+        params.setRelinearizeThreshold(self.settings.relinearize_threshold)
+        self._smoother = gtsam.IncrementalFixedLagSmoother(self.settings.lag, params)
+        self._key_index = 0
+        self._last_key = None
+        self._last_t = None
+        self._last_pose = None
+        self._bad_blocks = 0
+
+    def push(self, sample):
+        self._samples.append(sample)
+        if len(self._samples) < self.block:
+            return None
+        block = make_block(self._samples, self.account)
+        self._samples = []
+        if self.status != "tracking":
+            return self._search(block)
+        return self._track(block)
+
+    def _search(self, block):
+        self._pending.append(block)
+        horizon = block.t - self.settings.init_window
+        self._pending = [b for b in self._pending if b.t > horizon]
+        result = self.initializer.solve(self._pending)
+        self.last_init = result
+        if not result.ok:
+            return None
+        pose = gtsam.Pose3(gtsam.Rot3(result.rotation), result.position)
+        pending, self._pending = self._pending, []
+        self.status = "tracking"
+        self.fixes += 1
+        estimate = None
+        for b in pending:
+            estimate = self._add_block(b, pose)
+        return estimate
+
+    def _track(self, block):
+        estimate = self._add_block(block, self._last_pose)
+        if self._block_reduced_chi2(block, self._last_pose) > self.settings.lost_reduced_chi2:
+            self._bad_blocks += 1
+        else:
+            self._bad_blocks = 0
+        if self._bad_blocks >= self.settings.lost_after:
+            self.status = "lost"
+            self._reset_graph()
+            return None
+        return estimate
+
+    def _add_block(self, block, initial_pose):
+        key = gtsam.symbol("x", self._key_index)
+        self._key_index += 1
+        graph = gtsam.NonlinearFactorGraph()
+        for factor in block_factors(key, block, self.epm_moment, self.noise, self.rig.up_world,
+                                    self.settings.stacked, self.settings.with_norm, self.settings.robust):
+            graph.add(factor)
+        if self._last_key is not None:
+            noise = motion_noise(self.noise, block.t - self._last_t, self.settings.process_noise_scale)
+            graph.add(gtsam.BetweenFactorPose3(self._last_key, key, gtsam.Pose3(), noise))
+        values = gtsam.Values()
+        values.insert(key, initial_pose)
+        stamps = {key: block.t}
+        self._smoother.update(graph, values, stamps)
+        self._last_key, self._last_t = key, block.t
+        self._last_pose = self._smoother.calculateEstimatePose3(key)
+        covariance = self._smoother.marginalCovariance(key)
+        return Estimate(t=block.t, rotation=self._last_pose.rotation().matrix(),
+                        position=np.asarray(self._last_pose.translation()), covariance=np.asarray(covariance))
+
+    def _block_reduced_chi2(self, block, pose):
+        values = gtsam.Values()
+        values.insert(0, pose)
+        factors = block_factors(0, block, self.epm_moment, self.noise, self.rig.up_world, stacked=True)
+        rows = sum(f.dim() for f in factors)
+        return 2.0 * sum(f.error(values) for f in factors) / max(rows, 1)
