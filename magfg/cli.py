@@ -12,6 +12,7 @@ COMMANDS = {
     "simulate": "Simulate a recording of the rig (EPM motion, sensor pose, sensor model).",
     "info": "Describe what a recording holds, in words.",
     "localize": "Estimate the sensor pose from a recording; write the estimate CSV.",
+    "calibrate": "Fit Hall-sensor and accelerometer calibration from reference measurements.",
 }
 
 

@@ -18,7 +18,7 @@ class Evaluation:
     angle_error_deg: np.ndarray  # (K,)
     converged_step: int  # k (1-based) of the paper's criterion, −1 if never
     settled_step: int  # first k from which every estimate is within tolerance, −1 if the last is not
-    samples_per_step: float  # mean samples per estimate (n for the block estimators)
+    samples_until: np.ndarray  # (K,) samples of the recording up to and including each estimate
 
     @property
     def converged(self):
@@ -26,8 +26,8 @@ class Evaluation:
 
     @property
     def configurations_to_converge(self):
-        """The paper's speed n·k (EPM configurations used), None if not converged."""
-        return self.converged_step * self.samples_per_step if self.converged else None
+        """The paper's speed n·k: EPM configurations (samples) until convergence, None if never."""
+        return int(self.samples_until[self.converged_step - 1]) if self.converged else None
 
     def summary_lines(self):
         lines = [
@@ -37,14 +37,14 @@ class Evaluation:
         if self.converged:
             lines.append(
                 f"converged (paper's criterion) at step k = {self.converged_step}, "
-                f"n*k = {self.configurations_to_converge:.0f} EPM configurations, t = {self.t[self.converged_step - 1]:.2f} s"
+                f"n*k = {self.configurations_to_converge} EPM configurations, t = {self.t[self.converged_step - 1]:.2f} s"
             )
         else:
             lines.append(f"not converged by the paper's criterion ({CONVERGED_STEPS} consecutive steps in tolerance) "
                          f"within {len(self.t)} steps")
         if self.settled_step > 0:
             lines.append(f"within tolerance from step k = {self.settled_step} (t = {self.t[self.settled_step - 1]:.2f} s, "
-                         f"n*k = {self.settled_step * self.samples_per_step:.0f} configurations) to the end")
+                         f"{self.samples_until[self.settled_step - 1]} configurations) to the end")
         return lines
 
 
@@ -82,5 +82,5 @@ def evaluate(recording, estimates):
         angle_error_deg=angle_error_deg(R_true, R_est),
         converged_step=int(convergence_step(ok)),
         settled_step=_settled_step(ok),
-        samples_per_step=recording.n_samples / len(estimates),
+        samples_until=np.searchsorted(recording.t, t, side="right"),
     )

@@ -5,14 +5,17 @@ import sys
 from tqdm import tqdm
 
 from magfg.ekf import PaperEKF
+from magfg.smoother import FixedLagLocalizer
 
-ONLINE_METHODS = ("ekf",)
+ONLINE_METHODS = ("smoother", "ekf")
 
 
 def make_online_estimator(method, rig, epm_moment, block=None, lag=None):
     """An online estimator for ``method``, fed one sample at a time."""
     if method == "ekf":
         return PaperEKF(rig, epm_moment, block=block)
+    if method == "smoother":
+        return FixedLagLocalizer(rig, epm_moment, block=block, lag=lag)
     raise ValueError(f"unknown method {method!r}; choose one of {ONLINE_METHODS}")
 
 

@@ -26,11 +26,11 @@ def run(args):
     print(f"simulated {recording_path}:")
     for line in describe(recording):
         print("  " + line)
-    for method in ("ekf",):
-        estimates, estimator = localize(recording, method, block=None)
+    for method in ("smoother", "batch", "ekf"):
+        estimates, account, notes = localize(recording, method, block=None, static=True, progress=False)
         csv_path = folder / f"estimate_{method}.csv"
         write_estimates_csv(csv_path, estimates)
-        print(f"{method} ({csv_path}): {estimator.account.summary()}")
-        for line in evaluate(recording, estimates).summary_lines():
+        print(f"{method} ({csv_path}): {account.summary()}")
+        for line in notes + evaluate(recording, estimates).summary_lines():
             print("  " + line)
     return 0

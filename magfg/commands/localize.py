@@ -1,37 +1,67 @@
-"""magfg localize REC.h5 --method ekf --out EST.csv: estimate the pose over a recording."""
+"""magfg localize REC.h5 --method smoother|batch|ekf --out EST.csv: estimate the pose over a recording."""
 
+import time
+
+from magfg.batch import batch_refine
 from magfg.estimate import write_estimates_csv
 from magfg.evaluation import evaluate
 from magfg.localization import ONLINE_METHODS, make_online_estimator, run_online
 from magfg.recording import read_recording
 from magfg.rig import load_rig
+from magfg.smoother import SmootherSettings
+
+METHODS = ONLINE_METHODS + ("batch",)
 
 
 def configure(parser):
     rig = load_rig()
     parser.add_argument("recording", help="a magfg recording (.h5)")
-    parser.add_argument("--method", choices=ONLINE_METHODS, default="ekf", help="estimator (default ekf)")
+    parser.add_argument("--method", choices=METHODS, default="smoother",
+                        help="smoother: fixed-lag factor graph (real time); batch: whole-recording LM; "
+                             "ekf: the paper's EKF from T0 = I (default smoother)")
     parser.add_argument("--block", type=int, default=rig.block,
-                        help=f"samples (EPM configurations) per update (default {rig.block})")
+                        help=f"samples (EPM configurations) per pose key or EKF update (default {rig.block})")
+    parser.add_argument("--lag", type=float, default=SmootherSettings.lag,
+                        help=f"smoother window in s (default {SmootherSettings.lag:g})")
+    parser.add_argument("--static", action="store_true", help="batch: the sensor did not move (tight pose chain)")
     parser.add_argument("--out", help="estimate CSV to write (t,x,y,z,qw,qx,qy,qz, covariance)")
     parser.add_argument("--quiet", action="store_true", help="no progress bar")
 
 
-def localize(recording, method, block, lag=None, progress=True):
-    """Estimates and the estimator's sample account for ``recording``."""
-    estimator = make_online_estimator(method, load_rig(), recording.epm_moment, block=block, lag=lag)
-    return run_online(estimator, recording, progress=progress), estimator
+def localize(recording, method, block, lag=None, static=False, progress=True):
+    """Estimates, the sample account and notes (lines) for ``recording``."""
+    rig = load_rig()
+    if method == "batch":
+        result = batch_refine(recording, rig, block=block, static=static)
+        notes = [f"fix from the first {result.init_blocks} block(s) ({result.init.configurations} configurations), "
+                 f"LM converged in {result.iterations} iterations"]
+        return result.estimates, result.account, notes
+    estimator = make_online_estimator(method, rig, recording.epm_moment, block=block, lag=lag)
+    estimates = run_online(estimator, recording, progress=progress)
+    notes = []
+    if getattr(estimator, "diverged", False):
+        notes.append("the estimate diverged (left the plausible region) and was frozen")
+    if method == "smoother":
+        if estimator.fixes == 0:
+            notes.append(f"no fix: {estimator.last_init.reason if estimator.last_init else 'not enough data'}")
+        else:
+            notes.append(f"first fix at t = {estimates[0].t:.2f} s; {estimator.fixes} fix(es); status {estimator.status}")
+    return estimates, estimator.account, notes
 
 
 def run(args):
     recording = read_recording(args.recording)
-    estimates, estimator = localize(recording, args.method, args.block, progress=not args.quiet)
+    start = time.perf_counter()
+    estimates, account, notes = localize(recording, args.method, args.block, lag=args.lag, static=args.static,
+                                         progress=not args.quiet)
+    elapsed = time.perf_counter() - start
     if args.out:
         write_estimates_csv(args.out, estimates)
-    print(f"{args.method}: {len(estimates)} estimates from {args.recording}" + (f", written to {args.out}" if args.out else ""))
-    print("  " + estimator.account.summary())
-    if getattr(estimator, "diverged", False):
-        print("  the estimate diverged (left the plausible region) and was frozen")
+    print(f"{args.method}: {len(estimates)} estimates from {args.recording} in {elapsed:.2f} s"
+          + (f", written to {args.out}" if args.out else ""))
+    print("  " + account.summary())
+    for note in notes:
+        print("  " + note)
     if estimates:
         last = estimates[-1]
         print(f"  final pose: position {last.position.round(5)} m, quaternion (w,x,y,z) {last.quaternion_wxyz.round(4)}")
