@@ -29,7 +29,9 @@ from magfg.noise import graph_noise
 
 POSE_KEY = 0
 CANDIDATE_MARGIN = 0.02  # m searched beyond each workspace face
-MIN_CONFIGURATIONS = 2  # the paper's observability bound
+# Two configurations make the pose observable (the paper's bound), but the position search
+# fits three unknowns to the field norms, so it needs at least three.
+MIN_CONFIGURATIONS = 3
 MIN_CONFIGURATION_SPREAD = 1e-4  # m or rad: configurations closer than this count as one
 
 
@@ -89,7 +91,8 @@ class GlobalInitializer:
         mag, epm_position, epm_axis, up, _ = concatenate_blocks(blocks)
         k = len(mag)
         if k < MIN_CONFIGURATIONS:
-            return InitResult(False, f"unobservable: {k} usable EPM configuration(s), at least 2 are needed", configurations=k)
+            return InitResult(False, f"waiting: {k} usable EPM configuration(s), the position search needs "
+                                     f"{MIN_CONFIGURATIONS}", configurations=k)
         spread = max(np.ptp(epm_position, axis=0).max(), np.ptp(epm_axis, axis=0).max())
         if spread < MIN_CONFIGURATION_SPREAD:
             return InitResult(False, "unobservable: the EPM configuration does not change over the window, "

@@ -102,13 +102,12 @@ class FixedLagLocalizer:
         pending, self._pending = self._pending, []
         self.status = "tracking"
         self.fixes += 1
-        estimate = None
-        for b in pending:
-            estimate = self._add_block(b, pose)
-        return estimate
+        # All pending blocks go in one update: with small blocks a single key alone can be
+        # unobservable (one configuration), the chain of them is not.
+        return self._add_blocks(pending, pose)
 
     def _track(self, block):
-        estimate = self._add_block(block, self._last_pose)
+        estimate = self._add_blocks([block], self._last_pose)
         if self._block_reduced_chi2(block, self._last_pose) > self.settings.lost_reduced_chi2:
             self._bad_blocks += 1
         else:
@@ -119,24 +118,27 @@ class FixedLagLocalizer:
             return None
         return estimate
 
-    def _add_block(self, block, initial_pose):
-        key = gtsam.symbol("x", self._key_index)
-        self._key_index += 1
+    def _add_blocks(self, blocks, initial_pose):
+        """Add one key per block, chained to the previous one; return the newest estimate."""
         graph = gtsam.NonlinearFactorGraph()
-        for factor in block_factors(key, block, self.epm_moment, self.noise, self.rig.up_world,
-                                    self.settings.stacked, self.settings.with_norm, self.settings.robust):
-            graph.add(factor)
-        if self._last_key is not None:
-            noise = motion_noise(self.noise, block.t - self._last_t, self.settings.process_noise_scale)
-            graph.add(gtsam.BetweenFactorPose3(self._last_key, key, gtsam.Pose3(), noise))
         values = gtsam.Values()
-        values.insert(key, initial_pose)
-        stamps = {key: block.t}
+        stamps = {}
+        for block in blocks:
+            key = gtsam.symbol("x", self._key_index)
+            self._key_index += 1
+            for factor in block_factors(key, block, self.epm_moment, self.noise, self.rig.up_world,
+                                        self.settings.stacked, self.settings.with_norm, self.settings.robust):
+                graph.add(factor)
+            if self._last_key is not None:
+                noise = motion_noise(self.noise, block.t - self._last_t, self.settings.process_noise_scale)
+                graph.add(gtsam.BetweenFactorPose3(self._last_key, key, gtsam.Pose3(), noise))
+            values.insert(key, initial_pose)
+            stamps[key] = block.t
+            self._last_key, self._last_t = key, block.t
         self._smoother.update(graph, values, stamps)
-        self._last_key, self._last_t = key, block.t
-        self._last_pose = self._smoother.calculateEstimatePose3(key)
-        covariance = self._smoother.marginalCovariance(key)
-        return Estimate(t=block.t, rotation=self._last_pose.rotation().matrix(),
+        self._last_pose = self._smoother.calculateEstimatePose3(self._last_key)
+        covariance = self._smoother.marginalCovariance(self._last_key)
+        return Estimate(t=self._last_t, rotation=self._last_pose.rotation().matrix(),
                         position=np.asarray(self._last_pose.translation()), covariance=np.asarray(covariance))
 
     def _block_reduced_chi2(self, block, pose):
