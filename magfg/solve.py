@@ -24,12 +24,20 @@ class SolveResult:
 _I6, _ZERO6, _UNIT6 = np.eye(6), np.zeros(6), gtsam.noiseModel.Unit.Create(6)
 
 
-def levenberg_marquardt(graph, values, max_iterations=100, relative_tolerance=1e-9, initial_lambda=1e-5):
-    """Minimize ``graph`` from ``values`` (every variable a Pose3) with LM damping λ·I."""
-    error = graph.error(values)
-    lam = initial_lambda
+def levenberg_marquardt(graph, values, max_iterations=100, relative_tolerance=1e-6, initial_lambda=1e-5):
+    """Minimize ``graph`` from ``values`` (every variable a Pose3) with LM damping λ·I.
+
+    Each candidate step is linearized once; its error is read from that linearization, so
+    an accepted step costs one pass over the factors. (For robust noise models this is
+    the reweighted error, which is what the step acceptance needs.)
+    """
     keys = list(values.keys())
+    zero = gtsam.VectorValues()
+    for key in keys:
+        zero.insert(key, _ZERO6)
     linearized = graph.linearize(values)
+    error = linearized.error(zero)  # 0.5 Σ whitened residual² at the point itself
+    lam = initial_lambda
     iterations = 0
     for iterations in range(1, max_iterations + 1):
         while True:
@@ -37,15 +45,15 @@ def levenberg_marquardt(graph, values, max_iterations=100, relative_tolerance=1e
             for key in keys:
                 damped.add(key, np.sqrt(lam) * _I6, _ZERO6, _UNIT6)
             candidate = values.retract(damped.optimize())
-            candidate_error = graph.error(candidate)
+            candidate_linearized = graph.linearize(candidate)
+            candidate_error = candidate_linearized.error(zero)
             if candidate_error <= error:
                 break
             lam *= 10.0
             if lam > 1e10:
                 return SolveResult(values, linearized, error, iterations)
         decrease = error - candidate_error
-        values, error = candidate, candidate_error
-        linearized = graph.linearize(values)
+        values, error, linearized = candidate, candidate_error, candidate_linearized
         lam = max(lam / 10.0, 1e-12)
         if decrease <= relative_tolerance * max(error, 1e-300):
             break
