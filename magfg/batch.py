@@ -1,8 +1,8 @@
 """Offline refinement: every block of a recording in one Levenberg–Marquardt solve.
 
-The pose chain is the smoother's (one key per block, random-walk between factors); a
-static recording may declare itself static, which tightens the chain until it is
-effectively one pose. The chain starts from a global fix on the first blocks (no prior),
+The pose chain is the smoother's (one key per block, random-walk between factors). A
+recording declared static is the chain's limit of zero process noise: every block's
+factors on one pose, the exact maximum-likelihood solution for a sensor that did not move. The chain starts from a global fix on the first blocks (no prior),
 found by ``GlobalInitializer`` on a growing window until it succeeds.
 """
 
@@ -19,9 +19,6 @@ from magfg.noise import graph_noise
 from magfg.sample import SampleAccount
 from magfg.smoother import motion_noise
 from magfg.solve import levenberg_marquardt
-
-STATIC_PROCESS_SCALE = 1e-6  # × Qn density for a recording declared static
-
 
 @dataclass
 class BatchResult:
@@ -57,21 +54,27 @@ def batch_refine(recording, rig, block=None, static=False, stacked=True, with_no
     fix = gtsam.Pose3(gtsam.Rot3(init.rotation), init.position)
     graph = gtsam.NonlinearFactorGraph()
     values = gtsam.Values()
-    scale = process_noise_scale * (STATIC_PROCESS_SCALE if static else 1.0)
-    keys = [gtsam.symbol("x", i) for i in range(len(blocks))]
+    keys = [gtsam.symbol("x", 0 if static else i) for i in range(len(blocks))]
     for i, (key, b) in enumerate(zip(keys, blocks)):
         for factor in block_factors(key, b, recording.epm_moment, noise, rig.up_world, stacked, with_norm, robust):
             graph.add(factor)
+        if static:
+            continue
         if i:
             graph.add(gtsam.BetweenFactorPose3(keys[i - 1], key, gtsam.Pose3(),
-                                               motion_noise(noise, b.t - blocks[i - 1].t, scale)))
+                                               motion_noise(noise, b.t - blocks[i - 1].t, process_noise_scale)))
         values.insert(key, fix)
+    if static:
+        values.insert(keys[0], fix)
     solved = levenberg_marquardt(graph, values)
     result = solved.values
     marginals = gtsam.Marginals(solved.linearized, result) if covariances else None
     estimates = []
+    covariance = {}
     for key, b in zip(keys, blocks):
         pose = result.atPose3(key)
+        if covariances and key not in covariance:
+            covariance[key] = marginals.marginalCovariance(key)
         estimates.append(Estimate(t=b.t, rotation=pose.rotation().matrix(), position=np.asarray(pose.translation()),
-                                  covariance=marginals.marginalCovariance(key) if covariances else None))
+                                  covariance=covariance.get(key)))
     return BatchResult(estimates, account, init, count, solved.iterations, solved.error)
