@@ -79,6 +79,7 @@ class FixedLagLocalizer:
         self._last_t = None
         self._last_pose = None
         self._bad_blocks = 0
+        self._newest_factors = []
 
     def push(self, sample):
         self._samples.append(sample)
@@ -108,7 +109,7 @@ class FixedLagLocalizer:
 
     def _track(self, block):
         estimate = self._add_blocks([block], self._last_pose)
-        if self._block_reduced_chi2(block, self._last_pose) > self.settings.lost_reduced_chi2:
+        if self._newest_reduced_chi2() > self.settings.lost_reduced_chi2:
             self._bad_blocks += 1
         else:
             self._bad_blocks = 0
@@ -126,8 +127,9 @@ class FixedLagLocalizer:
         for block in blocks:
             key = gtsam.symbol("x", self._key_index)
             self._key_index += 1
-            for factor in block_factors(key, block, self.epm_moment, self.noise, self.rig.up_world,
-                                        self.settings.stacked, self.settings.with_norm, self.settings.robust):
+            self._newest_factors = block_factors(key, block, self.epm_moment, self.noise, self.rig.up_world,
+                                                 self.settings.stacked, self.settings.with_norm, self.settings.robust)
+            for factor in self._newest_factors:
                 graph.add(factor)
             if self._last_key is not None:
                 noise = motion_noise(self.noise, block.t - self._last_t, self.settings.process_noise_scale)
@@ -141,9 +143,9 @@ class FixedLagLocalizer:
         return Estimate(t=self._last_t, rotation=self._last_pose.rotation().matrix(),
                         position=np.asarray(self._last_pose.translation()), covariance=np.asarray(covariance))
 
-    def _block_reduced_chi2(self, block, pose):
+    def _newest_reduced_chi2(self):
+        """χ²/rows of the newest block's own factors at its current estimate."""
         values = gtsam.Values()
-        values.insert(0, pose)
-        factors = block_factors(0, block, self.epm_moment, self.noise, self.rig.up_world, stacked=True)
-        rows = sum(f.dim() for f in factors)
-        return 2.0 * sum(f.error(values) for f in factors) / max(rows, 1)
+        values.insert(self._last_key, self._last_pose)
+        rows = sum(f.dim() for f in self._newest_factors)
+        return 2.0 * sum(f.error(values) for f in self._newest_factors) / max(rows, 1)
