@@ -22,19 +22,18 @@ def block_factors(key, block, epm_moment, noise, up_world, stacked=True, with_no
     factors = []
     k = block.n_configurations
     if k:
+        sigmas = noise.field_sigmas(block.mag)  # (k, 3); the norm's σ is that of one axis
         if stacked:
-            rows = ([noise.field_norm] * k if with_norm else []) + [noise.field] * (3 * k)
+            rows = np.concatenate(([sigmas[:, 0]] if with_norm else []) + [sigmas.ravel()])
             factors.append(stacked_block_factor(key, block.mag, block.epm_position, block.epm_axis, epm_moment,
                                                 noise_model(rows, robust), with_norm))
         else:
-            field_noise = noise_model([noise.field] * 3, robust)
-            norm_noise = noise_model([noise.field_norm], robust)
             for i in range(k):
                 if with_norm:
                     factors.append(field_norm_factor(key, np.linalg.norm(block.mag[i]), block.epm_position[i],
-                                                     block.epm_axis[i], epm_moment, norm_noise))
+                                                     block.epm_axis[i], epm_moment, noise_model(sigmas[i, :1], robust)))
                 factors.append(field_factor(key, block.mag[i], block.epm_position[i], block.epm_axis[i],
-                                            epm_moment, field_noise))
+                                            epm_moment, noise_model(sigmas[i], robust)))
     if block.accel_count:
         sigma = noise.gravity / np.sqrt(block.accel_count)
         factors.append(gravity_factor(key, block.up_sensor, up_world, noise_model([sigma] * 3)))

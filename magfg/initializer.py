@@ -132,10 +132,10 @@ class GlobalInitializer:
         identity = np.eye(3)
 
         def residual(p):
-            return (field_norm(identity, p, epm_position, epm_axis, self.epm_moment)[0] - measured_norm) / self.noise.field_norm
+            return (field_norm(identity, p, epm_position, epm_axis, self.epm_moment)[0] - measured_norm) / self.noise.field
 
         def jacobian(p):
-            return field_norm(identity, p, epm_position, epm_axis, self.epm_moment)[1][:, 0, 3:] / self.noise.field_norm
+            return field_norm(identity, p, epm_position, epm_axis, self.epm_moment)[1][:, 0, 3:] / self.noise.field
 
         return [least_squares(residual, p0, jac=jacobian, method="lm").x for p0 in chosen]
 

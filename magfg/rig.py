@@ -93,6 +93,7 @@ class Rig:
     magnetometer: MagnetometerSpec
     ekf: EKFParams
     error_budgets: dict  # name -> ErrorBudget
+    factor_graph_field_relative_error: float  # relative field-model error the factor graph allows for
 
     @property
     def up_world(self):
@@ -133,6 +134,7 @@ def _read_rig(text):
         magnetometer=MagnetometerSpec(**raw["magnetometer"]),
         ekf=EKFParams(**ekf),
         error_budgets={name: ErrorBudget(name=name, **v) for name, v in raw["errors"].items()},
+        factor_graph_field_relative_error=raw["factor_graph"]["field_relative_error"],
     )
 
 
