@@ -138,3 +138,14 @@ def test_python_driven_lm_converges_from_a_random_start(rig):
     pose = solved.values.atPose3(0)
     assert position_error(p, pose.translation()) < 1e-4
     assert angle_error_deg(R, pose.rotation().matrix()) < 0.05
+
+
+def test_initializer_refuses_data_no_pose_explains(rig):
+    """Field readings unrelated to the EPMs (shuffled in time) fit no pose: no fix, and why."""
+    recording = simulate(SimulationSpec(seconds=2, seed=12))
+    shuffled = replace(recording, mag=np.random.default_rng(0).permutation(recording.mag))
+    result = GlobalInitializer(rig, recording.epm_moment).solve(blocks_of(shuffled, 20))
+    assert not result.ok
+    assert result.reason.startswith("poor fit")
+    smoother, estimates = run_smoother(rig, shuffled)
+    assert estimates == [] and smoother.fixes == 0
