@@ -44,6 +44,11 @@ def noise_model(sigmas, robust=None, robust_threshold=1.345):
     return gtsam.noiseModel.Robust.Create(estimators[robust].Create(robust_threshold), base)
 
 
+def _frozen(*arrays):
+    """Private float copies of the arrays a factor closes over, so callers may reuse theirs."""
+    return tuple(np.array(a, dtype=float) for a in arrays)
+
+
 def _pose_arrays(values, key):
     pose = values.atPose3(key)
     return pose.rotation().matrix(), np.asarray(pose.translation())
@@ -53,8 +58,7 @@ def field_factor(key, mag_sensor, epm_position, epm_axis, epm_moment, noise):
     """Field of m EPMs in one configuration: mag_sensor (3,) T; epm_position (m, 3) m and
     epm_axis (m, 3), world; epm_moment (m,) A·m²."""
     measured = np.asarray(mag_sensor, dtype=float).copy()
-    epm = (np.asarray(epm_position, dtype=float).copy(), np.asarray(epm_axis, dtype=float).copy(),
-           np.asarray(epm_moment, dtype=float).copy())
+    epm = _frozen(epm_position, epm_axis, epm_moment)
 
     def error(this, values, H):
         R, p = _pose_arrays(values, this.keys()[0])
@@ -69,8 +73,7 @@ def field_factor(key, mag_sensor, epm_position, epm_axis, epm_moment, noise):
 def field_norm_factor(key, norm_measured, epm_position, epm_axis, epm_moment, noise):
     """|B| of one configuration, norm_measured in T; EPM arrays as in ``field_factor``."""
     measured = float(norm_measured)
-    epm = (np.asarray(epm_position, dtype=float).copy(), np.asarray(epm_axis, dtype=float).copy(),
-           np.asarray(epm_moment, dtype=float).copy())
+    epm = _frozen(epm_position, epm_axis, epm_moment)
 
     def error(this, values, H):
         R, p = _pose_arrays(values, this.keys()[0])
@@ -92,8 +95,7 @@ def stacked_block_factor(key, mag_sensor, epm_position, epm_axis, epm_moment, no
     (n, m, 3) world, epm_moment (m,). Rows: norms (if ``with_norm``) then fields."""
     measured_field = np.asarray(mag_sensor, dtype=float).copy()
     measured_norm = np.linalg.norm(measured_field, axis=-1)
-    epm = (np.asarray(epm_position, dtype=float).copy(), np.asarray(epm_axis, dtype=float).copy(),
-           np.asarray(epm_moment, dtype=float).copy())
+    epm = _frozen(epm_position, epm_axis, epm_moment)
     n = len(measured_field)
     rows = stacked_block_rows(n, with_norm)
 
