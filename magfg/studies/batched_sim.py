@@ -21,21 +21,36 @@ from magfg.sensor_model import _quantize_and_saturate, draw_errors
 from magfg.sensor_motion import MotionSpec, random_pose, sensor_trajectory
 
 
+def _field_components(position, epm_position, moment_vector):
+    """Summed dipole field as x, y, z arrays (P, n), world frame; arguments as ``shared_path_field``.
+
+    Component arrays (P, n, m) are much faster in numpy than trailing axes of length 3.
+    """
+    position = np.asarray(position, dtype=float)
+    if position.ndim == 2:
+        position = position[:, None, :]
+    r = [position[..., i, None] - epm_position[..., i] for i in range(3)]  # 3 × (P, n, m)
+    mv = [moment_vector[..., i] for i in range(3)]
+    inv_d2 = 1.0 / (r[0] * r[0] + r[1] * r[1] + r[2] * r[2])
+    scale = MU0_OVER_4PI * inv_d2 * np.sqrt(inv_d2)
+    along = 3.0 * (r[0] * mv[0] + r[1] * mv[1] + r[2] * mv[2]) * inv_d2
+    return [(scale * (along * r[i] - mv[i])).sum(axis=-1) for i in range(3)]
+
+
 def shared_path_field(position, epm_position, moment_vector):
     """Summed point-dipole field (P, n, 3) in T, world frame.
 
     position (P, 3) or (P, n, 3) m, world; epm_position (n, m, 3) m and moment_vector
     (n, m, 3) A·m², world, shared by all P sensors.
     """
-    position = np.asarray(position, dtype=float)
-    if position.ndim == 2:
-        position = position[:, None, :]
-    r = position[:, :, None, :] - epm_position  # (P, n, m, 3)
-    inv_d2 = 1.0 / np.einsum("...i,...i->...", r, r)
-    inv_d3 = inv_d2 * np.sqrt(inv_d2)
-    r_dot_m = np.einsum("...i,...i->...", r, moment_vector)
-    field = MU0_OVER_4PI * inv_d3[..., None] * (3.0 * (r_dot_m * inv_d2)[..., None] * r - moment_vector)
-    return field.sum(axis=-2)
+    return np.stack(_field_components(position, epm_position, moment_vector), axis=-1)
+
+
+def _to_sensor(rotation, components):
+    """Rᵀ v as arrays (P, n) for world components 3 × (P, n); rotation (P, 3, 3) or (P, n, 3, 3)."""
+    R = rotation[:, None] if rotation.ndim == 3 else rotation
+    return [R[..., 0, i] * components[0] + R[..., 1, i] * components[1] + R[..., 2, i] * components[2]
+            for i in range(3)]
 
 
 def read_shared_path(rig, rotation, position, epm_position, epm_axis, epm_moment, errors, rng, rows=None):
@@ -59,13 +74,11 @@ def read_shared_path(rig, rotation, position, epm_position, epm_axis, epm_moment
     true_epm_position = epm_position + errors.epm_position
     true_epm_axis = np.einsum("mij,nmj->nmi", errors.epm_axis_rotation, epm_axis)
     moment_vector = (np.asarray(epm_moment, dtype=float) * errors.moment_scale)[:, None] * true_epm_axis
-    field_world = shared_path_field(position, true_epm_position, moment_vector)
-    Rt = np.swapaxes(rotation, -1, -2)
-    if Rt.ndim == 3:
-        Rt = Rt[:, None]
-    field_sensor = (Rt @ field_world[..., None])[..., 0]
+    field_world = _field_components(position, true_epm_position, moment_vector)
+    field_sensor = np.stack(_to_sensor(rotation, field_world), axis=-1)
+    at_rest = [np.full((1, 1), f) for f in -rig.gravity_world]  # specific force at rest, m/s², world
+    specific_force = np.stack(_to_sensor(rotation, at_rest), axis=-1)
     mag = field_sensor @ errors.hall_matrix.T + errors.hall_offset + rig.magnetometer.noise * mag_noise
-    specific_force = (Rt @ -rig.gravity_world)  # (R, 1 or n, 3)
     accel = specific_force + errors.accel_bias + rig.imu.accel_noise * accel_noise
     mag, mag_saturated = _quantize_and_saturate(mag, rig.magnetometer.lsb, rig.magnetometer.range)
     accel, accel_saturated = _quantize_and_saturate(accel, rig.imu.accel_lsb, rig.imu.accel_range)

@@ -15,12 +15,16 @@ PAPER_STYLE = {"color": "black", "linestyle": ":", "linewidth": 1.2}  # marks th
 
 
 def _plain(value):
-    """numpy scalars and arrays as JSON-friendly Python values."""
-    if isinstance(value, np.ndarray):
-        return value.tolist()
+    """JSON-ready copy: numpy values as Python ones, tuples as lists, NaN and ±inf as null."""
+    if isinstance(value, dict):
+        return {str(k): _plain(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple, np.ndarray)):
+        return [_plain(v) for v in value]
     if isinstance(value, np.generic):
-        return value.item()
-    raise TypeError(f"cannot write {type(value).__name__} to JSON")
+        value = value.item()
+    if isinstance(value, float) and not np.isfinite(value):
+        return None
+    return value
 
 
 def figure(rows=1, columns=1, width=6.4, height=4.2, **kwargs):
@@ -45,7 +49,7 @@ class StudyOutput:
 
     def write_summary(self, summary):
         path = self.dir / "summary.json"
-        path.write_text(json.dumps(summary, indent=2, default=_plain) + "\n")
+        path.write_text(json.dumps(_plain(summary), indent=2, allow_nan=False) + "\n")
         return path
 
     def write_report(self, title, comparison, sections):

@@ -16,6 +16,7 @@ import numpy as np
 from magfg.ekf import BatchedEKF
 from magfg.metrics import (
     CONVERGED_AXIS_ERROR,
+    CONVERGED_STEPS,
     CONVERGED_TRACE_ERROR,
     convergence_step,
     position_error,
@@ -50,6 +51,18 @@ class Traces:
             "orientation": convergence_step(self.rotation_ok),
         }
 
+    def outcome(self):
+        """Per-sensor results, arrays (P,): convergence steps (−1: never), final errors (m, e_R),
+        ``settled`` (in tolerance over the last 150 steps: converged at the finish), ``diverged``."""
+        steps = self.convergence()
+        ok = self.position_ok & self.rotation_ok
+        return {
+            "converged_step": steps["both"], "position_step": steps["position"], "orientation_step": steps["orientation"],
+            "final_position_error": self.position_error[:, -1], "final_trace_error": self.trace_error[:, -1],
+            "settled": ok[:, -CONVERGED_STEPS:].all(axis=1) & (self.n_steps >= CONVERGED_STEPS),
+            "diverged": self.diverged,
+        }
+
     @staticmethod
     def concatenate(traces):
         return Traces(*(np.concatenate([getattr(t, name) for t in traces]) for name in Traces.__dataclass_fields__))
@@ -70,6 +83,11 @@ class _Recorder:
         self.trace_error[:, k] = e_R
         self.position_ok[:, k] = np.all(np.abs(true_position - position) < CONVERGED_AXIS_ERROR, axis=-1)
         self.rotation_ok[:, k] = e_R < CONVERGED_TRACE_ERROR
+
+    def missing(self, k):
+        """No estimate at step k: errors NaN, out of tolerance."""
+        self.position_error[:, k] = np.nan
+        self.trace_error[:, k] = np.nan
 
     def traces(self, diverged):
         return Traces(self.position_error, self.trace_error, self.position_ok, self.rotation_ok, diverged)
@@ -124,18 +142,44 @@ def smoother_class():
         return None
 
 
-def run_smoother(rig, scenario, pose, lag):
-    """The fixed-lag smoother (``lag`` s) on sensor ``pose`` of ``scenario``; ``Traces`` of one row.
+def run_smoother(rig, scenario, pose, lag=None, n_blocks=None):
+    """The fixed-lag smoother on sensor ``pose`` of ``scenario`` for its first ``n_blocks`` blocks.
 
-    Each estimate it returns is scored against the truth at the last sample pushed.
+    ``lag`` in s (None: the smoother's default). Returns ``Traces`` of one row, one step
+    per block, scored against the truth at the block's last sample; a block after which
+    the smoother gives no estimate (still searching, or lost) scores NaN and out of tolerance.
     """
     localizer = smoother_class()(rig, scenario.epm_moment, block=scenario.block, lag=lag)
-    estimates = [(index, estimate) for index, estimate in
-                 ((i, localizer.push(sample)) for i, sample in enumerate(scenario.samples(rig, pose)))
-                 if estimate is not None]
-    recorder = _Recorder(1, len(estimates))
-    for k, (index, estimate) in enumerate(estimates):
-        true_rotation, true_position = scenario.truth(index)
-        recorder.record(k, true_rotation[pose:pose + 1], true_position[pose:pose + 1],
-                        estimate.rotation[None], estimate.position[None])
+    n_blocks = scenario.n_blocks if n_blocks is None else min(n_blocks, scenario.n_blocks)
+    recorder = _Recorder(1, n_blocks)
+    samples = scenario.samples(rig, pose)
+    for k in range(n_blocks):
+        for _ in range(scenario.block):
+            estimate = localizer.push(next(samples))
+        true_rotation, true_position = scenario.truth(scenario.block_slice(k).stop - 1)
+        if estimate is None:
+            recorder.missing(k)
+        else:
+            recorder.record(k, true_rotation[pose:pose + 1], true_position[pose:pose + 1],
+                            estimate.rotation[None], estimate.position[None])
     return recorder.traces(np.zeros(1, dtype=bool))
+
+
+def summarize(outcome, block):
+    """Headline numbers of one ``Traces.outcome()`` for blocks of ``block`` samples.
+
+    configurations = n·k, the paper's speed; its mean and median run over converged
+    sensors only (None if none converged); final errors are medians over all sensors.
+    """
+    converged = outcome["converged_step"] > 0
+    configurations = block * outcome["converged_step"][converged]
+    return {
+        "poses": int(len(converged)),
+        "converged_fraction": float(converged.mean()),
+        "settled_fraction": float(outcome["settled"].mean()),
+        "diverged_fraction": float(outcome["diverged"].mean()),
+        "mean_configurations": float(configurations.mean()) if converged.any() else None,
+        "median_configurations": float(np.median(configurations)) if converged.any() else None,
+        "median_final_position_error": float(np.nanmedian(outcome["final_position_error"])),
+        "median_final_trace_error": float(np.nanmedian(outcome["final_trace_error"])),
+    }
