@@ -1,0 +1,89 @@
+"""The emulated rig: a random static sensor pose, random EPM paths, and the physics the emulated chips read.
+
+``EmulatedRig`` is drawn in the main process (``draw_emulated_rig``) and sent to the reader
+process, where ``Physics`` gives the chips ``truth(t) -> (field_sensor_T, specific_force_sensor_mps2,
+angular_rate_sensor_radps)`` at monotonic time t: the dipole field of the EPMs at their
+interpolated pose (as the pairer interpolates it) rotated into the sensor frame, gravity's
+specific force, zero rotation, plus the rig's sensor noise. The EPM source releases the
+same path's poses at run times ``path_t``.
+"""
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from factors.dipole import summed_field_world
+from magfg.live.readings import EpmPose
+from magfg.live.pairing import interpolate_pose
+
+PATH_MARGIN_S = 2.0  # s of EPM path beyond the run, so the last readings still have poses after them
+
+
+@dataclass(frozen=True)
+class EmulatedRig:
+    """Truth of an emulated run. Pose world from sensor; path (N,) run-time s, (N, m, 3) m and unit axes, world."""
+
+    rotation: np.ndarray  # (3, 3)
+    position: np.ndarray  # (3,) m, world
+    path_t: np.ndarray  # (N,) s since the reader was ready
+    epm_position: np.ndarray  # (N, m, 3) m, world
+    epm_axis: np.ndarray  # (N, m, 3), world
+    epm_moment: np.ndarray  # (m,) A·m²
+    gravity: np.ndarray  # (3,) m/s², world
+    field_noise: float  # T, standard deviation per axis
+    accel_noise: float  # m/s²
+    gyro_noise: float  # rad/s
+    fault_rate: float  # probability of each fault kind (see emulation.FaultRates)
+    seed: int
+
+    @property
+    def n_epms(self):
+        return len(self.epm_moment)
+
+
+def draw_emulated_rig(rig, n_epms, seconds, seed, fault_rate):
+    """A random static pose (``random_pose``) and random EPM paths (``random_epm_paths``) from ``seed``."""
+    from magfg.epm_paths import random_epm_paths
+    from magfg.sensor_motion import random_pose
+
+    rng = np.random.default_rng(seed)
+    rotation, position = random_pose(rig, rng)
+    n = int(np.ceil((seconds + PATH_MARGIN_S) * rig.rate)) + 1
+    epm_position, epm_axis = random_epm_paths(rig, n_epms, n, rig.rate, rng)
+    return EmulatedRig(
+        rotation=rotation, position=position, path_t=np.arange(n) / rig.rate,
+        epm_position=epm_position, epm_axis=epm_axis, epm_moment=np.full(n_epms, rig.epm.moment),
+        gravity=np.asarray(rig.gravity_world, dtype=float), field_noise=rig.magnetometer.noise,
+        accel_noise=rig.imu.accel_noise, gyro_noise=rig.imu.gyro_noise, fault_rate=float(fault_rate), seed=int(seed),
+    )
+
+
+class Physics:
+    """``truth(t)`` for the emulated chips; run time 0 is ``t0`` (monotonic s), set once the reader is ready."""
+
+    def __init__(self, emulated, noise_seed):
+        self.emulated = emulated
+        self.t0 = None
+        self.rng = np.random.default_rng(noise_seed)
+        self._specific_force = emulated.rotation.T @ -emulated.gravity
+
+    def epm_at(self, run_t):
+        """EPM position (m, 3) and axis (m, 3) at run time ``run_t`` (s), held at the path's ends."""
+        e = self.emulated
+        i = int(np.searchsorted(e.path_t, run_t, side="right"))
+        if i == 0 or i == len(e.path_t):
+            k = 0 if i == 0 else -1
+            return e.epm_position[k], e.epm_axis[k]
+        before = EpmPose(e.path_t[i - 1], e.epm_position[i - 1], e.epm_axis[i - 1])
+        after = EpmPose(e.path_t[i], e.epm_position[i], e.epm_axis[i])
+        return interpolate_pose(before, after, run_t)
+
+    def __call__(self, t):
+        e = self.emulated
+        run_t = -np.inf if self.t0 is None else t - self.t0
+        epm_position, epm_axis = self.epm_at(run_t)
+        field_world, _ = summed_field_world(e.position, epm_position, epm_axis, e.epm_moment)
+        noise = self.rng.normal(size=(3, 3))
+        return (e.rotation.T @ field_world + e.field_noise * noise[0],
+                self._specific_force + e.accel_noise * noise[1],
+                e.gyro_noise * noise[2])
