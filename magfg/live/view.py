@@ -1,0 +1,103 @@
+"""The live terminal view on stderr: one status line, refreshed in place on a TTY, else printed every second.
+
+It shows run time, estimator status, the latest pose (position mm, world frame; quaternion
+w, x, y, z world from sensor), its uncertainty (σ position mm and σ rotation deg: the
+largest standard deviation over directions, from the estimate's covariance), the rate of
+samples reaching the estimator and the readings dropped so far. Warnings (solver falling
+behind, malformed EPM lines) are printed on their own line.
+"""
+
+import sys
+import time
+from dataclasses import dataclass
+
+import numpy as np
+
+TTY_INTERVAL_S = 0.2
+LINE_INTERVAL_S = 1.0
+
+
+@dataclass
+class ViewState:
+    """What the pipeline shows; times in run-time s."""
+
+    t: float
+    status: str  # the estimator's, e.g. "searching", "tracking"; "" if it has none
+    estimate: object  # latest magfg.estimate.Estimate or None
+    samples: int  # samples given to the estimator so far
+    dropped: int  # readings dropped so far, all reasons
+    overflowed: int  # of which: queue overflows
+
+
+def sigmas(covariance):
+    """(σ rotation rad, σ position m): square roots of the largest eigenvalues of the [ω, v] blocks."""
+    cov = np.asarray(covariance)
+    return (float(np.sqrt(max(np.linalg.eigvalsh(cov[:3, :3]).max(), 0.0))),
+            float(np.sqrt(max(np.linalg.eigvalsh(cov[3:, 3:]).max(), 0.0))))
+
+
+def format_state(state, rate):
+    parts = [f"t {state.t:6.1f} s"]
+    if state.status:
+        parts.append(f"{state.status:9s}")
+    e = state.estimate
+    if e is None:
+        parts.append("no estimate yet")
+    else:
+        parts.append("p [" + " ".join(f"{1e3 * v:7.2f}" for v in e.position) + "] mm")
+        parts.append("q [" + " ".join(f"{v:+.4f}" for v in e.quaternion_wxyz) + "]")
+        if e.covariance is not None:
+            s_rot, s_pos = sigmas(e.covariance)
+            parts.append(f"σp {1e3 * s_pos:.3f} mm σθ {np.degrees(s_rot):.3f}°")
+    parts.append(f"{rate:5.1f} samples/s")
+    parts.append(f"dropped {state.dropped}" + (f" ({state.overflowed} queue overflow)" if state.overflowed else ""))
+    return "  ".join(parts)
+
+
+class LiveView:
+    """Writes ``ViewState`` lines to ``stream`` (stderr by default); disabled: writes nothing."""
+
+    def __init__(self, stream=None, enabled=True, clock=time.monotonic):
+        self.stream = stream or sys.stderr
+        self.enabled = enabled
+        self.tty = enabled and hasattr(self.stream, "isatty") and self.stream.isatty()
+        self.interval = TTY_INTERVAL_S if self.tty else LINE_INTERVAL_S
+        self._clock = clock
+        self._last = None  # (clock, samples) at the last line
+        self._rate = 0.0  # samples/s over the last interval
+        self._open_line = False
+
+    def update(self, state, force=False):
+        if not self.enabled:
+            return
+        now = self._clock()
+        if self._last is None:
+            self._last = (now, state.samples)
+            return
+        elapsed = now - self._last[0]
+        if elapsed < self.interval and not force:
+            return
+        if elapsed >= self.interval / 2:  # a forced line right after another keeps the last rate
+            self._rate = (state.samples - self._last[1]) / elapsed
+            self._last = (now, state.samples)
+        line = format_state(state, self._rate)
+        if self.tty:
+            self.stream.write("\r\x1b[K" + line)
+            self._open_line = True
+        else:
+            self.stream.write(line + "\n")
+        self.stream.flush()
+
+    def warn(self, text):
+        if not self.enabled:
+            return
+        if self._open_line:
+            self.stream.write("\r\x1b[K")
+        self.stream.write(text + "\n")
+        self.stream.flush()
+
+    def close(self):
+        if self._open_line:
+            self.stream.write("\n")
+            self.stream.flush()
+            self._open_line = False
