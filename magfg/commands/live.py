@@ -5,7 +5,9 @@ fixed-lag smoother (default) or the paper's EKF; a status line on stderr shows p
 at the end the estimates go to --out, the session to --record, and the account is printed.
 """
 
+import signal
 import sys
+from contextlib import contextmanager
 from pathlib import Path
 
 import numpy as np
@@ -167,13 +169,26 @@ def _report(args, result, estimator, moment, rig, truth):
     return 0 if ok else 1
 
 
+@contextmanager
+def _sigterm_stops_cleanly():
+    """SIGTERM ends the run like Ctrl-C (account printed, outputs written) while the pipeline runs."""
+    def interrupt(signum, frame):
+        raise KeyboardInterrupt
+
+    previous = signal.signal(signal.SIGTERM, interrupt)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGTERM, previous)
+
+
 def run(args):
     rig = load_rig()
     try:
         _check_args(args, rig)
         calibration = load_calibration(args.calibration) if args.calibration else None
         sensors, source, moment, truth, seconds, text = _setup(args, rig)
-        with source:
+        with source, _sigterm_stops_cleanly():
             estimator = make_online_estimator(args.method, rig, moment, args.block, args.lag)
             pairing = PairingSettings(epm_tolerance=args.epm_tolerance, imu_tolerance=args.imu_tolerance)
             print(f"magfg live: {text}; method {args.method}", flush=True)

@@ -198,7 +198,11 @@ class ReplayedSensors:
 def _read_loop(sensors, t_end, data, stop, report):
     failed = overflowed = 0
     in_a_row = {MAGNETOMETER: 0, IMU: 0}
+    parent = multiprocessing.parent_process()
     for stream, outcome in sensors.readings(t_end, stop):
+        if parent is not None and not parent.is_alive():
+            report.error = "the main process is gone; stopped"
+            return
         account = report.accounts[stream]
         account.read += 1
         if isinstance(outcome, str):
