@@ -5,6 +5,7 @@ import io
 import json
 import os
 import socket
+import threading
 import time
 from pathlib import Path
 
@@ -275,6 +276,49 @@ def test_replayed_recording_pairs_exactly_and_matches_offline_estimates(rig):
     offline = run_online(make_online_estimator("ekf", rig, recording.epm_moment, block=10), recording, progress=False)
     assert len(result.estimates) == len(offline) == recording.n_samples // 10
     np.testing.assert_array_equal([e.position for e in result.estimates], [e.position for e in offline])
+
+
+class PipedPoses(FileLineSource):
+    """EPM poses of an emulated rig written as JSON lines into a pipe, in real time, by a thread."""
+
+    def __init__(self, emulated):
+        self.read_fd, self.write_fd = os.pipe()
+        super().__init__(2, fd=self.read_fd, description="pipe")
+        self.emulated, self.done = emulated, threading.Event()
+
+    def start(self, t0):
+        self.thread = threading.Thread(target=self._send, args=(t0,), daemon=True)
+        self.thread.start()
+
+    def _send(self, t0):
+        e = self.emulated
+        for t, position, axis in zip(t0 + e.path_t, e.epm_position, e.epm_axis):
+            if self.done.wait(max(0.0, t - time.monotonic())):
+                break
+            os.write(self.write_fd, format_pose_line(EpmPose(float(t), position, axis)).encode())
+        os.close(self.write_fd)
+
+    def close(self):
+        self.done.set()
+        self.thread.join(timeout=5)
+        os.close(self.read_fd)
+
+
+def test_poses_from_a_line_stream_pair_and_localize(rig):
+    emulated = draw_emulated_rig(rig, n_epms=2, seconds=3.0, seed=3, fault_rate=0.0)
+    stream = io.StringIO()
+    source = PipedPoses(emulated)
+    result = run_pipeline(EmulatedSensors(emulated, rig.rate), source, FixedLagLocalizer(rig, emulated.epm_moment),
+                          seconds=3.0, view=LiveView(stream))
+    assert not source.thread.is_alive()
+    mag_stages = result.stages[MAGNETOMETER]
+    assert len(result.samples) >= 0.95 * mag_stages["reader"].read and result.balanced
+    assert source.account.read > 100 and not source.account.dropped  # every line parsed
+    assert result.accounts[EPM].used > 0.9 * len(result.samples)
+    recording = session_recording(result.samples, emulated.epm_moment, rig.gravity_world,
+                                  (emulated.rotation, emulated.position))
+    assert evaluate(recording, result.estimates).position_error[-1] < 2e-3
+    assert "no EPM pose" not in stream.getvalue()
 
 
 # --- the command ---------------------------------------------------------------------------------

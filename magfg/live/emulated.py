@@ -36,10 +36,6 @@ class EmulatedRig:
     fault_rate: float  # probability of each fault kind (see emulation.FaultRates)
     seed: int
 
-    @property
-    def n_epms(self):
-        return len(self.epm_moment)
-
 
 def draw_emulated_rig(rig, n_epms, seconds, seed, fault_rate):
     """A random static pose (``random_pose``) and random EPM paths (``random_epm_paths``) from ``seed``."""

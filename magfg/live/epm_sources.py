@@ -42,7 +42,6 @@ class ScheduledEpmSource(_Source):
         self.schedule = schedule
         self.position = np.asarray(position, dtype=float)
         self.axis = np.asarray(axis, dtype=float)
-        self.n_epms = self.position.shape[1]
         self.description = description
         self.account = StreamAccount()
         self.problems = []

@@ -25,6 +25,7 @@ from magfg.sample import SampleAccount
 POLL_S = 0.002  # s, longest wait for a reading before the EPM source and pairer are polled again
 WARNING_INTERVAL_S = 1.0
 MAX_LINE_WARNINGS = 5
+NO_POSE_WARNING_S = 2.0  # s of run time without any EPM pose before the view says so
 INCOMPLETE_BLOCK = "incomplete final block (run ended)"
 ACCEL_SATURATED = "accelerometer saturated (gravity not used)"
 
@@ -121,6 +122,7 @@ class _Consumer:
         self._warned_overflow = (0, -np.inf)  # (count, clock) at the last overflow warning
         self._line_warnings = 0
         self._warned_source_end = False
+        self._warned_no_pose = False
 
     def now(self):
         return time.monotonic() - self.t0
@@ -149,6 +151,10 @@ class _Consumer:
             self._line_warnings += 1
             if self._line_warnings == MAX_LINE_WARNINGS:
                 self.view.warn("EPM pose stream: further malformed lines are only counted")
+        if not self._warned_no_pose and self.epm_source.account.read == 0 and self.now() > NO_POSE_WARNING_S:
+            self._warned_no_pose = True
+            self.view.warn(f"no EPM pose from {self.epm_source.description} in the first {NO_POSE_WARNING_S:g} s: "
+                           "readings stay unpaired until poses arrive")
         if self.epm_source.finished and not self._warned_source_end:
             self._warned_source_end = True
             self.view.warn(f"EPM pose source {self.epm_source.description} ended at t = {self.now():.2f} s")

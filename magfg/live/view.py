@@ -7,6 +7,7 @@ samples reaching the estimator and the readings dropped so far. Warnings (solver
 behind, malformed EPM lines) are printed on their own line.
 """
 
+import shutil
 import sys
 import time
 from dataclasses import dataclass
@@ -81,8 +82,8 @@ class LiveView:
             self._rate = (state.samples - self._last[1]) / elapsed
             self._last = (now, state.samples)
         line = format_state(state, self._rate)
-        if self.tty:
-            self.stream.write("\r\x1b[K" + line)
+        if self.tty:  # one row, or the carriage return cannot rewrite it
+            self.stream.write("\r\x1b[K" + line[: shutil.get_terminal_size().columns - 1])
             self._open_line = True
         else:
             self.stream.write(line + "\n")
