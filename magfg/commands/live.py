@@ -154,19 +154,36 @@ def _report(args, result, estimator, moment, rig, truth):
         print("  against the emulated truth:")
         for line in evaluate(recording, result.estimates).summary_lines():
             print("    " + line)
+    written = _write_outputs(args, result, recording, truth)
+    for line in account_lines(result) + fault_lines(result):
+        print(line)
+    if not written:
+        return 2
+    ok = result.balanced and faults_match(result) is not False and stuck_reads_match(result)
+    return 0 if ok else 1
+
+
+def _write_outputs(args, result, recording, truth):
+    """Write --out and --record; a failure is reported and does not hide the rest. True if all were written."""
+    ok = True
     if args.out:
-        write_estimates_csv(args.out, result.estimates)
-        print(f"  estimates written to {args.out}")
+        try:
+            write_estimates_csv(args.out, result.estimates)
+            print(f"  estimates written to {args.out}")
+        except OSError as exc:
+            print(f"  could not write {args.out}: {exc}", file=sys.stderr)
+            ok = False
     if args.record:
         if recording is None:
             print("  nothing to record: no sample was paired")
-        else:
+            return ok
+        try:
             write_recording(args.record, recording)
             print(f"  session recorded to {args.record}" + (" (with the emulated truth)" if truth is not None else ""))
-    for line in account_lines(result) + fault_lines(result):
-        print(line)
-    ok = result.balanced and faults_match(result) is not False and stuck_reads_match(result)
-    return 0 if ok else 1
+        except (RecordingError, OSError) as exc:
+            print(f"  could not record the session to {args.record}: {exc}", file=sys.stderr)
+            ok = False
+    return ok
 
 
 @contextmanager
