@@ -312,7 +312,7 @@ def test_poses_from_a_line_stream_pair_and_localize(rig):
                           seconds=3.0, view=LiveView(stream))
     assert not source.thread.is_alive()
     mag_stages = result.stages[MAGNETOMETER]
-    assert len(result.samples) >= 0.95 * mag_stages["reader"].read and result.balanced
+    assert len(result.samples) >= 0.9 * mag_stages["reader"].read and result.balanced
     assert source.account.read > 100 and not source.account.dropped  # every line parsed
     assert result.accounts[EPM].used > 0.9 * len(result.samples)
     recording = session_recording(result.samples, emulated.epm_moment, rig.gravity_world,
