@@ -25,7 +25,7 @@ from magfg.simulate import SimulationSpec, simulate
 def latency_ms(recording, method, rig, quiet):
     estimator = make_online_estimator(method, rig, recording.epm_moment)
     result = run_pipeline(ReplayedSensors.of(recording), recording_source(recording), estimator,
-                          view=LiveView(enabled=not quiet))
+                          view=LiveView(status=not quiet))
     if not result.balanced:
         raise SystemExit(f"{method}: the account does not balance: {result.accounts}")
     return 1e3 * result.latencies, result

@@ -86,7 +86,7 @@ def configure(parser):
                         help=f"largest time between paired Hall and IMU readings (default {PairingSettings.imu_tolerance:g} s)")
     parser.add_argument("--imu-address", type=_address, default=0x6A, help="--bus: LSM6DS3 address (default 0x6A)")
     parser.add_argument("--mag-address", type=_address, default=0x0C, help="--bus: MLX90395 address (default 0x0C)")
-    parser.add_argument("--quiet", action="store_true", help="no live status line")
+    parser.add_argument("--quiet", action="store_true", help="no live status line (warnings are still shown)")
 
 
 def _check_output(path, option):
@@ -210,7 +210,7 @@ def run(args):
             pairing = PairingSettings(epm_tolerance=args.epm_tolerance, imu_tolerance=args.imu_tolerance)
             print(f"magfg live: {text}; method {args.method}", flush=True)
             result = run_pipeline(sensors, source, estimator, seconds=seconds, queue_size=args.queue_size,
-                                  pairing=pairing, calibration=calibration, view=LiveView(enabled=not args.quiet))
+                                  pairing=pairing, calibration=calibration, view=LiveView(status=not args.quiet))
         return _report(args, result, estimator, moment, rig, truth)
     except (RecordingError, CalibrationError, ValueError, OSError, RuntimeError) as exc:
         print(f"magfg live: error: {exc}", file=sys.stderr)

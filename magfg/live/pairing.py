@@ -26,7 +26,7 @@ OUT_OF_ORDER = "out of order (not later than the previous one)"
 @dataclass(frozen=True)
 class PairingSettings:
     epm_tolerance: float = 0.02  # s: one period of the arms' 50 Hz pose stream
-    imu_tolerance: float = 0.02  # s: one period of the sensors' 50 Hz
+    imu_tolerance: float = 0.02  # s: one period at the sensors' 50 Hz
     max_wait: float = 0.25  # s after an anchor's time before it is decided with what has arrived
 
     def __post_init__(self):

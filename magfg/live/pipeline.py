@@ -201,7 +201,7 @@ def run_pipeline(sensors, epm_source, estimator, *, seconds=None, queue_size=256
     epm_source: an ``epm_sources`` source (closed at the end). Raises RuntimeError if the
     reader cannot start (e.g. no sensor answers), with the reader's reason.
     """
-    view = view or LiveView(enabled=False)
+    view = view or LiveView(status=False)
     with ReaderProcess(sensors, seconds=seconds, queue_size=queue_size) as reader, epm_source:
         t0 = reader.wait_ready()
         epm_source.start(t0)

@@ -4,7 +4,7 @@ It shows run time, estimator status, the latest pose (position mm, world frame; 
 w, x, y, z world from sensor), its uncertainty (σ position mm and σ rotation deg: the
 largest standard deviation over directions, from the estimate's covariance), the rate of
 samples reaching the estimator and the readings dropped so far. Warnings (solver falling
-behind, malformed EPM lines) are printed on their own line.
+behind, malformed EPM lines) are printed on their own line, with or without the status line.
 """
 
 import shutil
@@ -56,12 +56,12 @@ def format_state(state, rate):
 
 
 class LiveView:
-    """Writes ``ViewState`` lines to ``stream`` (stderr by default); disabled: writes nothing."""
+    """Writes ``ViewState`` lines (if ``status``) and warnings to ``stream`` (stderr by default)."""
 
-    def __init__(self, stream=None, enabled=True, clock=time.monotonic):
+    def __init__(self, stream=None, status=True, clock=time.monotonic):
         self.stream = stream or sys.stderr
-        self.enabled = enabled
-        self.tty = enabled and hasattr(self.stream, "isatty") and self.stream.isatty()
+        self.status = status
+        self.tty = status and hasattr(self.stream, "isatty") and self.stream.isatty()
         self.interval = TTY_INTERVAL_S if self.tty else LINE_INTERVAL_S
         self._clock = clock
         self._last = None  # (clock, samples) at the last line
@@ -69,7 +69,7 @@ class LiveView:
         self._open_line = False
 
     def update(self, state, force=False):
-        if not self.enabled:
+        if not self.status:
             return
         now = self._clock()
         if self._last is None:
@@ -90,8 +90,6 @@ class LiveView:
         self.stream.flush()
 
     def warn(self, text):
-        if not self.enabled:
-            return
         if self._open_line:
             self.stream.write("\r\x1b[K")
         self.stream.write(text + "\n")
