@@ -38,20 +38,22 @@ def sigmas(covariance):
 
 
 def format_state(state, rate):
-    parts = [f"t {state.t:6.1f} s"]
+    """One status line, most important first (a narrow terminal cuts the end)."""
+    parts = [f"t {state.t:.1f} s"]
     if state.status:
-        parts.append(f"{state.status:9s}")
+        parts.append(state.status)
     e = state.estimate
     if e is None:
         parts.append("no estimate yet")
     else:
-        parts.append("p [" + " ".join(f"{1e3 * v:7.2f}" for v in e.position) + "] mm")
-        parts.append("q [" + " ".join(f"{v:+.4f}" for v in e.quaternion_wxyz) + "]")
+        parts.append("p [" + " ".join(f"{1e3 * v:.2f}" for v in e.position) + "] mm")
         if e.covariance is not None:
             s_rot, s_pos = sigmas(e.covariance)
             parts.append(f"σp {1e3 * s_pos:.3f} mm σθ {np.degrees(s_rot):.3f}°")
-    parts.append(f"{rate:5.1f} samples/s")
+    parts.append(f"{rate:.1f} Hz")
     parts.append(f"dropped {state.dropped}" + (f" ({state.overflowed} queue overflow)" if state.overflowed else ""))
+    if e is not None:
+        parts.append("q [" + " ".join(f"{v:+.4f}" for v in e.quaternion_wxyz) + "]")
     return "  ".join(parts)
 
 
