@@ -4,7 +4,8 @@ Replays a recording through the whole live pipeline (reader process, bounded que
 with the recording's EPM poses as a pose stream, estimator) at real-time speed, once with
 the fixed-lag smoother and once with the paper's EKF, and prints the median and p99 latency
 of the estimates (one per block of n samples; latency counted from the block's last
-reading). The status line on stderr shows progress.
+reading), and the p99 after the first estimate (the smoother's first one includes its
+global initialization). The status line on stderr shows progress.
 Run: python benchmarks/bench_live_latency.py [--seconds 20] [--recording REC.h5]
 """
 
@@ -48,8 +49,11 @@ def main():
           "through the live pipeline in real time")
     for method in ONLINE_METHODS:
         latency, result = latency_ms(recording, method, rig, args.quiet)
+        if len(latency) < 2:
+            raise SystemExit(f"{method}: {len(latency)} estimate(s): replay a longer recording")
         print(f"{method:9s} {len(latency):4d} estimates  latency median {np.median(latency):6.2f} ms  "
               f"p99 {np.percentile(latency, 99):6.2f} ms  max {latency.max():6.2f} ms  "
+              f"p99 after the first {np.percentile(latency[1:], 99):6.2f} ms  "
               f"({result.accounts['magnetometer'].used} samples used)")
 
 
