@@ -223,7 +223,8 @@ def _read_loop(sensors, t_end, data, stop, report):
 
 def reader_main(spec, seconds, data, results, stop):
     """Entry point of the reader process (see module docstring); ``seconds`` None: until ``stop``."""
-    signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C is the main process's to handle
+    for signum in (signal.SIGINT, signal.SIGTERM):  # Ctrl-C and SIGTERM to the group: the main process stops us
+        signal.signal(signum, signal.SIG_IGN)
     report = ReaderReport()
     sensors = None
     try:
