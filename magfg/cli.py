@@ -13,6 +13,7 @@ COMMANDS = {
     "info": "Describe what a recording holds, in words.",
     "localize": "Estimate the sensor pose from a recording; write the estimate CSV.",
     "calibrate": "Fit Hall-sensor and accelerometer calibration from reference measurements.",
+    "live": "Localize live from the I²C sensors (or emulated chips) and the arms' EPM poses.",
 }
 
 
