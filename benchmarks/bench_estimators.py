@@ -3,7 +3,7 @@
 m = 2 EPMs, n = 20, 50 Hz, random static poses anywhere in the workspace at any
 orientation; once noise-only, once with the realistic error budget. Prints, per method:
 convergence rate (the paper's criterion), time to first fix (s of data and n·k), median and
-95th-percentile final errors, per-update latency (median, p99), and — noise-only — the
+95th-percentile final errors, per-sample latency (median, p99, measured alone), and — noise-only — the
 batch position RMSE beside the Cramér–Rao bound from the factors' information at the true
 pose. Also times the batch on one 10-minute recording. Saves a figure of error vs time.
 
@@ -65,25 +65,25 @@ def run_pose(errors, seed, seconds):
     rig = load_rig()
     recording = simulate(SimulationSpec(n_epms=2, seconds=seconds, seed=seed, errors=errors))
     out = {"crb_position": position_crb(rig, recording)}
-    runs = {}
-    runs["ekf"] = timed_online(PaperEKF(rig, recording.epm_moment), recording)
-    runs["smoother"] = timed_online(FixedLagLocalizer(rig, recording.epm_moment), recording)
-    start = time.perf_counter()
+    runs = {
+        "ekf": timed_online(PaperEKF(rig, recording.epm_moment), recording)[0],
+        "smoother": timed_online(FixedLagLocalizer(rig, recording.epm_moment), recording)[0],
+    }
     try:
         batch = batch_refine(recording, rig, static=True, covariances=False)
-        runs["batch"] = (batch.estimates, np.array([time.perf_counter() - start]))
+        runs["batch"] = batch.estimates
         out["batch_fix_samples"] = batch.init_blocks * rig.block
-    except ValueError:
-        runs["batch"] = ([], np.array([time.perf_counter() - start]))
+    except ValueError:  # no fix anywhere in the recording: counted as not converged
+        runs["batch"] = []
         out["batch_fix_samples"] = None
-    for method, (estimates, latency) in runs.items():
+    for method, estimates in runs.items():
         if not estimates:
             out[method] = None
             continue
         ev = evaluate(recording, estimates)
         out[method] = {
             "t": ev.t, "position_error": ev.position_error, "angle_error": ev.angle_error_deg,
-            "converged": ev.converged, "fix_samples": ev.configurations_to_converge, "latency": latency,
+            "converged": ev.converged, "fix_samples": ev.configurations_to_converge,
         }
     if out["batch"] is not None:  # the batch smooths over all data: its fix is the initializer's window
         out["batch"]["fix_samples"] = out["batch_fix_samples"] if out["batch"]["converged"] else None
@@ -93,7 +93,7 @@ def run_pose(errors, seed, seconds):
 def summarize(results, rig, label):
     print(f"\n== {label}: {len(results)} random static poses, m = 2, n = {rig.block}, {rig.rate:g} Hz ==")
     header = (f"{'method':<9} {'converged':>9} {'fix median s':>12} {'fix n*k':>8} {'fix p95 s':>9} "
-              f"{'e_p med mm':>10} {'e_p p95 mm':>10} {'e_R med deg':>11} {'e_R p95 deg':>11} {'latency med/p99 ms':>19}")
+              f"{'e_p med mm':>10} {'e_p p95 mm':>10} {'e_R med deg':>11} {'e_R p95 deg':>11}")
     print(header)
     for method in METHODS:
         runs = [r[method] for r in results]
@@ -102,21 +102,19 @@ def summarize(results, rig, label):
         fixes = np.array([r["fix_samples"] for r in converged if r["fix_samples"] is not None], dtype=float)
         e_p = np.array([r["position_error"][-1] for r in ok]) * 1e3
         e_R = np.array([r["angle_error"][-1] for r in ok])
-        latency = np.concatenate([r["latency"] for r in ok]) * 1e3
-        lat = (f"{np.median(latency):.3f}/{np.percentile(latency, 99):.3f}" if method != "batch"
-               else f"{np.median(latency) / 1e3:.2f} s per rec")
         fix_s = fixes / rig.rate
         print(f"{method:<9} {len(converged) / len(runs):>8.0%} "
               f"{np.median(fix_s) if len(fixes) else float('nan'):>12.2f} "
               f"{np.median(fixes) if len(fixes) else float('nan'):>8.0f} "
               f"{np.percentile(fix_s, 95) if len(fixes) else float('nan'):>9.2f} "
               f"{np.median(e_p):>10.3f} {np.percentile(e_p, 95):>10.3f} {np.median(e_R):>11.3f} "
-              f"{np.percentile(e_R, 95):>11.3f} {lat:>19}")
-    batch = [r["batch"] for r in results if r["batch"] is not None]
-    rmse = np.sqrt(np.mean([r["position_error"][-1] ** 2 for r in batch]))
-    crb = np.sqrt(np.mean([r["crb_position"] for r in results]))
-    print(f"batch position RMSE {rmse * 1e6:.2f} µm vs Cramér–Rao bound {crb * 1e6:.2f} µm: ratio {rmse / crb:.3f}"
-          + (" (target <= 1.1 on noise-only data)" if label.startswith("noise") else ""))
+              f"{np.percentile(e_R, 95):>11.3f}")
+    if label.startswith("noise"):  # with unmodelled rig errors the noise-only bound does not apply
+        batch = [r["batch"] for r in results if r["batch"] is not None]
+        rmse = np.sqrt(np.mean([r["position_error"][-1] ** 2 for r in batch]))
+        crb = np.sqrt(np.mean([r["crb_position"] for r in results]))
+        print(f"batch position RMSE {rmse * 1e6:.2f} µm vs Cramér–Rao bound {crb * 1e6:.2f} µm: "
+              f"ratio {rmse / crb:.3f} (target <= 1.1)")
 
 
 def plot(all_results, seconds, path):
@@ -153,6 +151,26 @@ def plot(all_results, seconds, path):
     fig.savefig(path, dpi=120)
 
 
+def measure_latency(rig, poses, seconds):
+    """Per-sample push latency of the smoother and the EKF, one process, poses run in turn."""
+    latency = {"ekf": [], "smoother": []}
+    updates = {"ekf": [], "smoother": []}
+    for seed in range(poses):
+        recording = simulate(SimulationSpec(n_epms=2, seconds=seconds, seed=1000 + seed))
+        for method, estimator in (("ekf", PaperEKF(rig, recording.epm_moment)),
+                                  ("smoother", FixedLagLocalizer(rig, recording.epm_moment))):
+            estimates, per_sample = timed_online(estimator, recording)
+            latency[method].append(per_sample)
+            updates[method].append(per_sample[rig.block - 1::rig.block])
+    print(f"\nper-sample latency at 50 Hz ({poses} recordings of {seconds:g} s, one core, sequential):")
+    for method in ("smoother", "ekf"):
+        per_sample = np.concatenate(latency[method]) * 1e3
+        per_block = np.concatenate(updates[method]) * 1e3
+        print(f"  {method:<9} per sample median {np.median(per_sample):.3f} ms, p99 {np.percentile(per_sample, 99):.3f} ms, "
+              f"max {per_sample.max():.1f} ms; block update median {np.median(per_block):.3f} ms, "
+              f"p99 {np.percentile(per_block, 99):.3f} ms" + ("  (target: p99 per sample <= 2 ms)" if method == "smoother" else ""))
+
+
 def time_long_batch(rig):
     recording = simulate(SimulationSpec(n_epms=2, seconds=600, seed=1))
     for static in (True, False):
@@ -160,7 +178,7 @@ def time_long_batch(rig):
         batch_refine(recording, rig, static=static)
         elapsed = time.perf_counter() - start
         print(f"batch on a 10-minute recording ({recording.n_samples} samples, "
-              f"{'static' if static else 'random-walk'} chain, with covariances): {elapsed:.2f} s (target <= 5 s)")
+              f"{'static: one pose' if static else 'random-walk pose chain'}, with covariances): {elapsed:.2f} s (target <= 5 s)")
 
 
 def main():
@@ -168,6 +186,7 @@ def main():
     parser.add_argument("--poses", type=int, default=50)
     parser.add_argument("--seconds", type=float, default=120.0)
     parser.add_argument("--jobs", type=int, default=2)
+    parser.add_argument("--latency-poses", type=int, default=10)
     parser.add_argument("--out", type=Path, default=Path("benchmarks/out"))
     args = parser.parse_args()
     rig = load_rig()
@@ -181,6 +200,7 @@ def main():
     figure = args.out / "estimators_error_vs_time.png"
     plot(all_results, args.seconds, figure)
     print(f"\nfigure: {figure}")
+    measure_latency(rig, poses=args.latency_poses, seconds=60.0)
     time_long_batch(rig)
 
 
