@@ -8,21 +8,22 @@ import numpy as np
 
 MU0_OVER_4PI = 1e-7  # T·m/A
 SINGULAR_DISTANCE = 1e-6  # m; closer than this to a dipole centre the model is undefined
+_EYE3 = np.eye(3)
+_EYE3.flags.writeable = False
 
 
 class SingularFieldError(ValueError):
     """The field was asked for at (numerically) the centre of a dipole."""
 
 
-def dipole_field_world(r, moment_vector):
-    """Field (..., 3) in T and its gradient dB/dr (..., 3, 3) in T/m of dipoles.
+def _dipole_terms(r, m):
+    """Field (..., 3) in T of each dipole and the factors of its gradient (T/m).
 
-    ``r`` (..., 3) is the offset from each dipole centre to the field point, world frame,
-    in m; ``moment_vector`` (..., 3) is each dipole's moment in A·m², world frame.
-    The gradient is symmetric (the field is curl-free) and traceless (divergence-free).
+    ``m`` is the moment vector scaled by μ0 / 4π (T·m³). With k = 3 / |r|⁵, u = k r,
+    h = m − 5/2 (r·m) r / |r|² and c = k (r·m), the gradient
+    k ((r·m) I + r mᵀ + m rᵀ − 5 (r·m) r rᵀ / |r|²) is c I + u hᵀ + h uᵀ (see ``_gradient``).
+    Returns field, u, h (..., 3) and c (...,).
     """
-    r = np.asarray(r, dtype=float)
-    m = np.asarray(moment_vector, dtype=float)
     dist2 = np.einsum("...i,...i->...", r, r)
     if dist2.min() < SINGULAR_DISTANCE**2:
         closest = float(np.sqrt(dist2.min()))
@@ -33,16 +34,28 @@ def dipole_field_world(r, moment_vector):
     inv_d2 = 1.0 / dist2
     inv_d3 = inv_d2 * np.sqrt(inv_d2)
     r_dot_m = np.einsum("...i,...i->...", r, m)
-    field = MU0_OVER_4PI * inv_d3[..., None] * (3.0 * (r_dot_m * inv_d2)[..., None] * r - m)
-    k5 = (3.0 * MU0_OVER_4PI * inv_d3 * inv_d2)[..., None, None]
-    outer_rm = r[..., :, None] * m[..., None, :]
-    outer_rr = r[..., :, None] * r[..., None, :]
-    gradient = k5 * (
-        r_dot_m[..., None, None] * (np.eye(3) - 5.0 * inv_d2[..., None, None] * outer_rr)
-        + outer_rm
-        + np.swapaxes(outer_rm, -1, -2)
-    )
-    return field, gradient
+    along = (r_dot_m * inv_d2)[..., None] * r  # (r·m) r / |r|²
+    field = inv_d3[..., None] * (3.0 * along - m)
+    k5 = 3.0 * inv_d3 * inv_d2
+    return field, k5[..., None] * r, m - 2.5 * along, k5 * r_dot_m
+
+
+def _gradient(uh, c):
+    """Gradient c I + U + Uᵀ (..., 3, 3) in T/m from U = u hᵀ (..., 3, 3) and c (...,), or their sums
+    over dipoles; exactly symmetric."""
+    return uh + uh.swapaxes(-1, -2) + c[..., None, None] * _EYE3
+
+
+def dipole_field_world(r, moment_vector):
+    """Field (..., 3) in T and its gradient dB/dr (..., 3, 3) in T/m of dipoles.
+
+    ``r`` (..., 3) is the offset from each dipole centre to the field point, world frame,
+    in m; ``moment_vector`` (..., 3) is each dipole's moment in A·m², world frame.
+    The gradient is symmetric (the field is curl-free) and traceless (divergence-free).
+    """
+    r = np.asarray(r, dtype=float)
+    field, u, h, c = _dipole_terms(r, MU0_OVER_4PI * np.asarray(moment_vector, dtype=float))
+    return field, _gradient(u[..., :, None] * h[..., None, :], c)
 
 
 def summed_field_world(position, epm_position, epm_axis, epm_moment):
@@ -53,7 +66,8 @@ def summed_field_world(position, epm_position, epm_axis, epm_moment):
     Returns field (..., 3) in T and gradient dB/dp (..., 3, 3) in T/m.
     """
     position = np.asarray(position, dtype=float)
-    moment_vector = np.asarray(epm_moment, dtype=float)[..., None] * np.asarray(epm_axis, dtype=float)
+    scaled_moment = MU0_OVER_4PI * np.asarray(epm_moment, dtype=float)  # T·m³
     r = position[..., None, :] - np.asarray(epm_position, dtype=float)
-    field, gradient = dipole_field_world(r, moment_vector)
-    return field.sum(axis=-2), gradient.sum(axis=-3)
+    field, u, h, c = _dipole_terms(r, scaled_moment[..., None] * np.asarray(epm_axis, dtype=float))
+    # Σ_j u_j h_jᵀ over the EPMs is one (3 × m)(m × 3) product per field point.
+    return field.sum(axis=-2), _gradient(u.swapaxes(-1, -2) @ h, c.sum(axis=-1))

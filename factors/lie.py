@@ -3,30 +3,40 @@
 Conventions match GTSAM: a pose is (R, p) with R the world-from-sensor rotation and p
 the sensor position in the world frame; tangent vectors are ξ = [ω, v] (rad, m), and
 ``se3_retract`` is GTSAM's Pose3 Expmap applied on the right, T·Exp(ξ).
+
+These run once per filter step on tiny arrays, where each numpy call costs microseconds,
+so constants are built once and the formulas use as few calls as they can.
 """
 
 import numpy as np
 
 _SMALL_ANGLE = 1e-8  # rad; below this, second-order Taylor expansions are exact to double precision
+_EYE3 = np.eye(3)
+_EYE3.flags.writeable = False
+
+# [w]× flattened row-major is w @ _HAT_BASIS: entry (i, j) is −ε_ijk w_k. Every column holds
+# at most one ±1, so the product is exact (each entry is ±w_k or 0).
+_HAT_BASIS = np.zeros((3, 9))
+for _k, (_i, _j) in enumerate([(2, 1), (0, 2), (1, 0)]):
+    _HAT_BASIS[_k, 3 * _i + _j], _HAT_BASIS[_k, 3 * _j + _i] = 1.0, -1.0
+_HAT_BASIS_OMEGA = np.concatenate([_HAT_BASIS, np.zeros((3, 9))])  # [ω]× from ξ = [ω, v]: ξ @ this
+_HAT_BASIS.flags.writeable = _HAT_BASIS_OMEGA.flags.writeable = False
 
 
 def hat(w):
     """Skew-symmetric matrices [w]× of shape (..., 3, 3) from vectors w of shape (..., 3)."""
     w = np.asarray(w, dtype=float)
-    W = np.zeros(w.shape[:-1] + (3, 3))
-    W[..., 0, 1], W[..., 0, 2] = -w[..., 2], w[..., 1]
-    W[..., 1, 0], W[..., 1, 2] = w[..., 2], -w[..., 0]
-    W[..., 2, 0], W[..., 2, 1] = -w[..., 1], w[..., 0]
-    return W
+    return (w @ _HAT_BASIS).reshape(w.shape[:-1] + (3, 3))
 
 
 def _rodrigues_coefficients(theta):
     """Return a = sin θ / θ, b = (1 − cos θ) / θ², c = (θ − sin θ) / θ³, safe at θ → 0."""
     small = theta < _SMALL_ANGLE
-    t = np.where(small, 1.0, theta)
+    any_small = np.count_nonzero(small) > 0  # cheaper than small.any() on tiny arrays
+    t = np.where(small, 1.0, theta) if any_small else theta
     sin, cos, t2 = np.sin(t), np.cos(t), t * t
     a, b, c = sin / t, (1.0 - cos) / t2, (t - sin) / (t2 * t)
-    if small.any():
+    if any_small:
         theta2 = theta**2
         a = np.where(small, 1.0 - theta2 / 6.0, a)
         b = np.where(small, 0.5 - theta2 / 24.0, b)
@@ -37,10 +47,9 @@ def _rodrigues_coefficients(theta):
 def so3_exp(w):
     """Rotation matrices Exp(w), shape (..., 3, 3), from rotation vectors w (..., 3) in rad."""
     w = np.asarray(w, dtype=float)
-    theta = np.linalg.norm(w, axis=-1)
-    a, b, _ = _rodrigues_coefficients(theta)
+    a, b, _ = _rodrigues_coefficients(np.linalg.norm(w, axis=-1))
     W = hat(w)
-    return np.eye(3) + a[..., None, None] * W + b[..., None, None] * (W @ W)
+    return _EYE3 + a[..., None, None] * W + b[..., None, None] * (W @ W)
 
 
 def so3_log(R):
@@ -59,7 +68,7 @@ def so3_log(R):
     w = np.where(small, 0.5, theta / (2.0 * safe_sin))[..., None] * vee
     if np.any(near_pi):
         # Near π, sin θ is tiny; the axis a comes from (sym(R) − cos θ I) / (1 − cos θ) = a aᵀ.
-        sym = 0.5 * (R + np.swapaxes(R, -1, -2)) - cos_theta[..., None, None] * np.eye(3)
+        sym = 0.5 * (R + np.swapaxes(R, -1, -2)) - cos_theta[..., None, None] * _EYE3
         outer = sym / (1.0 - cos_theta)[..., None, None]
         k = np.argmax(np.diagonal(outer, axis1=-2, axis2=-1), axis=-1)
         column = np.take_along_axis(outer, k[..., None, None], axis=-1)[..., 0]
@@ -77,9 +86,9 @@ def se3_retract(R, p, xi):
     """
     xi = np.asarray(xi, dtype=float)
     w, v = xi[..., :3], xi[..., 3:]
-    a, b, c = _rodrigues_coefficients(np.sqrt(np.einsum("...i,...i->...", w, w)))
-    W = hat(w)
-    W2 = W @ W
-    exp_w = np.eye(3) + a[..., None, None] * W + b[..., None, None] * W2
-    left_jacobian = np.eye(3) + b[..., None, None] * W + c[..., None, None] * W2
-    return R @ exp_w, p + (R @ (left_jacobian @ v[..., None]))[..., 0]
+    _, b, c = _rodrigues_coefficients(np.sqrt(np.einsum("...i,...i->...", w, w)))
+    W = (xi @ _HAT_BASIS_OMEGA).reshape(xi.shape[:-1] + (3, 3))  # [ω]×
+    left_jacobian = _EYE3 + b[..., None, None] * W + c[..., None, None] * (W @ W)
+    # Exp(ω) = I + a W + b W² = I + J_l(ω) W (as W³ = −θ² W), so R' = R + (R J_l) W.
+    RJ = R @ left_jacobian
+    return R + RJ @ W, p + (RJ @ v[..., None])[..., 0]

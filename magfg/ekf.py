@@ -3,7 +3,7 @@
 State: world-from-sensor pose T and its covariance P (6, 6) in the right-perturbation
 tangent ξ = [ω, v]. One update consumes a block of n samples (n EPM configurations):
 h = [|B_1| … |B_n|, B_1 … B_n, G] with B_i the sensor-frame field and G the unit up
-direction in the sensor frame. Prediction is the paper's static model, P ← P + Qn (the
+direction in the sensor frame (stacked here sample by sample, [|B_i|, B_i], then G). Prediction is the paper's static model, P ← P + Qn (the
 paper uses no gyro input); the update is T ← T·Exp(K ỹ), P̄ = P − K S Kᵀ, computed in the
 algebraically identical information form (P⁻¹ + Hᵀ R⁻¹ H)⁻¹ so that a block costs 6 × 6
 solves instead of a (4n + 3)-square one. Covariances are the paper's Table I, from rig.toml.
@@ -21,6 +21,8 @@ from magfg.sample import SampleAccount
 
 DIVERGENCE_RADIUS = 2.0  # m from the workspace centre: an estimate beyond this has diverged
 MIN_EPM_DISTANCE = 0.01  # m: an estimate this close to an EPM centre has diverged
+_EYE3, _EYE6 = np.eye(3), np.eye(6)
+_EYE3.flags.writeable = _EYE6.flags.writeable = False
 
 
 def paper_covariances(ekf_params):
@@ -28,6 +30,14 @@ def paper_covariances(ekf_params):
     p0 = np.diag([ekf_params.p0_orientation] * 3 + [ekf_params.p0_position] * 3)
     qn = np.diag([ekf_params.qn_orientation] * 3 + [ekf_params.qn_position] * 3)
     return p0, qn
+
+
+def _congruence(R):
+    """(P, 9, 9) matrices K, K[3j + k, 3i + l] = R_ji R_kl: flattened row-major, Rᵀ G R = G K.
+
+    One product per pose then rotates all n gradients of a block into the sensor frame.
+    """
+    return (R[:, :, None, :, None] * R[:, None, :, None, :]).reshape(-1, 9, 9)
 
 
 class BatchedEKF:
@@ -46,9 +56,18 @@ class BatchedEKF:
         self.covariance = np.broadcast_to(p0, (n_poses, 6, 6)).copy()
         self.diverged = np.zeros(n_poses, dtype=bool)
         self.up_world = rig.up_world
-        self._r_norm = rig.ekf.r_field_norm
-        self._r_field = rig.ekf.r_field
-        self._r_gravity = rig.ekf.r_gravity
+        # Information weights R⁻¹ of one sample's rows [field norm, field x, y, z] (1/T²) and of the
+        # gravity block's rows [padding, up x, y, z]; the padding row carries no information.
+        w_field = 1.0 / np.asarray(rig.ekf.r_field, dtype=float)
+        self._sample_weights = np.concatenate([[1.0 / rig.ekf.r_field_norm], w_field])
+        self._gravity_weights = np.array([0.0] + [1.0 / rig.ekf.r_gravity] * 3)
+        self._row_weights = {}  # n -> (n + 1, 4) weights of a block update's rows, made once per n
+
+    def _weights(self, n):
+        """Weights R⁻¹ (n + 1, 4) of the stacked rows for blocks of n samples (see ``update``)."""
+        if n not in self._row_weights:
+            self._row_weights[n] = np.concatenate([np.tile(self._sample_weights, (n, 1)), self._gravity_weights[None]])
+        return self._row_weights[n]
 
     def update(self, accel, mag, epm_position, epm_axis, mag_valid=None, accel_valid=None):
         """One prediction + update on a block of n samples for every pose.
@@ -60,52 +79,62 @@ class BatchedEKF:
         n_poses, n = mag.shape[:2]
         mag_valid = np.ones((n_poses, n), dtype=bool) if mag_valid is None else mag_valid
         accel_valid = np.ones((n_poses, n), dtype=bool) if accel_valid is None else accel_valid
-        active = ~self.diverged
-        R = self.rotation
-        Rt = np.swapaxes(R, -1, -2)
-        position = np.where(active[:, None], self.position, 0.0)
-        field_world, gradient_world = summed_field_world(position[:, None, :], epm_position, epm_axis, self.epm_moment)
-        norm = np.sqrt(np.einsum("pni,pni->pn", field_world, field_world))
-        field_sensor = (Rt[:, None] @ field_world[..., None])[..., 0]  # (P, n, 3)
-        up_sensor = Rt @ self.up_world  # (P, 3)
-        # Rows of H with respect to [ω, v] (see factors.models), stacked as the paper's h.
-        grad_in_sensor = Rt[:, None] @ gradient_world @ R[:, None]  # (P, n, 3, 3)
-        h_norm = np.zeros((n_poses, n, 6))
-        h_norm[..., 3:] = (field_sensor[..., None, :] @ grad_in_sensor)[..., 0, :] / norm[..., None]
-        h_field = np.concatenate([hat(field_sensor), grad_in_sensor], axis=-1).reshape(n_poses, 3 * n, 6)
-        h_gravity = np.concatenate([hat(up_sensor), np.zeros((n_poses, 3, 3))], axis=-1)
-        H = np.concatenate([h_norm, h_field, h_gravity], axis=1)  # (P, 4n + 3, 6)
+        # Frozen (diverged) filters are evaluated at a harmless stand-in pose, then left unchanged.
+        frozen = np.count_nonzero(self.diverged) > 0
+        R, position = self.rotation, self.position
+        if frozen:
+            active = ~self.diverged
+            R = np.where(active[:, None, None], R, _EYE3)
+            position = np.where(active[:, None], position, 0.0)
+        field_world, gradient_world = summed_field_world(position[:, None, :], epm_position, epm_axis,
+                                                         self.epm_moment)  # (P, n, 3) T, (P, n, 3, 3) T/m
+        field = field_world @ R  # sensor frame, Rᵀ B (rows)
+        gradient = (gradient_world.reshape(n_poses, n, 9) @ _congruence(R)).reshape(n_poses, n, 3, 3)  # Rᵀ (dB/dp) R
 
-        accel_sum = (accel_valid[:, None, :] @ accel)[:, 0]  # (P, 3)
-        accel_norm = np.sqrt(np.einsum("pi,pi->p", accel_sum, accel_sum))
-        gravity_ok = accel_valid.any(axis=1) & (accel_norm > 0)
-        gravity_measured = accel_sum / np.where(gravity_ok, accel_norm, 1.0)[:, None]
-        innovation = np.concatenate(
-            [np.sqrt(np.einsum("pni,pni->pn", mag, mag)) - norm, (mag - field_sensor).reshape(n_poses, 3 * n),
-             gravity_measured - up_sensor], axis=1)
-        weight = np.concatenate(
-            [mag_valid / self._r_norm, (mag_valid[..., None] / self._r_field).reshape(n_poses, 3 * n),
-             np.repeat(gravity_ok[:, None] / self._r_gravity, 3, axis=1)], axis=1)
-        HtW = np.swapaxes(H * weight[..., None], -1, -2)  # Hᵀ R⁻¹ (rows left out have zero weight)
-        predicted = self.covariance + self.process_noise
+        # The paper's h, stacked in n + 1 blocks of 4 rows: sample i gives [|B_i|, B_i], and the
+        # gravity block [padding, G] (a zero row of zero weight keeps the blocks alike). One array
+        # holds the n + 1 predicted vectors, then the n + 1 measured ones (mag, Σ valid accel).
+        vectors = np.concatenate([field, (self.up_world @ R)[:, None], mag, accel_valid[:, None, :] @ accel], axis=1)
+        norms = np.sqrt(np.einsum("pbi,pbi->pb", vectors, vectors))
+        predicted, measured = vectors[:, :n + 1], vectors[:, n + 1:]
+        predicted_norm, measured_norm = norms[:, :n + 1], norms[:, n + 1:]
+        gravity_ok = measured_norm[:, n] > 0  # false when no sample is valid: the sum is then exactly 0
+        np.divide(measured[:, n], measured_norm[:, n, None], out=measured[:, n], where=gravity_ok[:, None])
+        valid = np.concatenate([mag_valid, gravity_ok[:, None]], axis=1)  # (P, n + 1)
+        weight = (valid[..., None] * self._weights(n)).reshape(n_poses, -1, 1)
+        # [H | ỹ]: 6 columns of H with respect to [ω, v] (see factors.models), and the innovation as
+        # a 7th column so that one product gives both HᵀR⁻¹H and HᵀR⁻¹ỹ.
+        Hy = np.zeros((n_poses, n + 1, 4, 7))
+        np.einsum("pni,pnij->pnj", field / predicted_norm[:, :n, None], gradient, out=Hy[:, :n, 0, 3:6])  # ∂|B|/∂v
+        Hy[..., 1:, :3] = hat(predicted)
+        Hy[:, :n, 1:, 3:6] = gradient
+        np.subtract(measured_norm, predicted_norm, out=Hy[..., 0, 6])
+        np.subtract(measured, predicted, out=Hy[..., 1:, 6])
+        Hy = Hy.reshape(n_poses, 4 * (n + 1), 7)
+        HtW = (Hy[..., :6] * weight).swapaxes(-1, -2)  # Hᵀ R⁻¹ (rows left out have zero weight)
+        information = HtW @ Hy  # [HᵀR⁻¹H | HᵀR⁻¹ỹ]
+        prior = self.covariance + self.process_noise
         # (P⁻¹ + HᵀR⁻¹H)⁻¹ = P (I + HᵀR⁻¹H P)⁻¹: one 6 × 6 inverse per pose.
-        posterior = predicted @ np.linalg.inv(np.eye(6) + HtW @ H @ predicted)
-        posterior = 0.5 * (posterior + np.swapaxes(posterior, -1, -2))
-        step = (posterior @ (HtW @ innovation[..., None]))[..., 0]  # K ỹ
+        posterior = prior @ np.linalg.inv(_EYE6 + information[..., :6] @ prior)
+        posterior = 0.5 * (posterior + posterior.swapaxes(-1, -2))
+        step = (posterior @ information[..., 6:])[..., 0]  # K ỹ
         new_rotation, new_position = se3_retract(R, self.position, step)
-        self.rotation = np.where(active[:, None, None], new_rotation, self.rotation)
-        self.position = np.where(active[:, None], new_position, self.position)
-        self.covariance = np.where(active[:, None, None], posterior, self.covariance)
+        if frozen:
+            new_rotation = np.where(active[:, None, None], new_rotation, self.rotation)
+            new_position = np.where(active[:, None], new_position, self.position)
+            posterior = np.where(active[:, None, None], posterior, self.covariance)
+        self.rotation, self.position, self.covariance = new_rotation, new_position, posterior
         self._mark_diverged(epm_position)
 
     def _mark_diverged(self, epm_position):
+        """Freeze filters whose position is non-finite, too far out, or at an EPM of the last sample."""
         position = self.position
-        offsets = position[:, None, :] - epm_position[..., -1, :, :]
-        near_epm = np.einsum("pmi,pmi->pm", offsets, offsets).min(axis=-1) < MIN_EPM_DISTANCE**2
-        far = np.einsum("pi,pi->p", position, position) > DIVERGENCE_RADIUS**2
-        # NaN fails every comparison, so a non-finite pose is caught by "not within bounds".
-        finite = np.isfinite(position.sum(axis=-1) + self.rotation.sum(axis=(-1, -2)))
-        self.diverged |= far | near_epm | ~finite
+        offsets = position[:, None, :] - epm_position[..., -1, :, :]  # (P, m, 3) m
+        closest = np.einsum("pmi,pmi->pm", offsets, offsets).min(axis=-1)
+        # NaN fails every comparison, so "ok" is false for a non-finite position. A non-finite
+        # rotation always comes with one: p' = p + R J_l v (se3_retract) involves every entry of R and ξ.
+        ok = (closest >= MIN_EPM_DISTANCE**2) & (np.einsum("pi,pi->p", position, position) <= DIVERGENCE_RADIUS**2)
+        self.diverged |= ~ok
 
 
 class PaperEKF:
@@ -122,11 +151,19 @@ class PaperEKF:
             raise ValueError(f"block must be at least 1 sample, got {self.block}")
         self.filter = BatchedEKF(rig, 1, epm_moment, rotation, position)
         self.account = SampleAccount()
-        self._buffer = []
+        self._filled = 0  # samples of the current block already in the buffers
+        self._buffers = None  # the block's arrays in BatchedEKF.update's layout, made on the first sample
 
     @property
     def diverged(self):
         return bool(self.filter.diverged[0])
+
+    def _new_buffers(self, n_epms):
+        """Arrays for one block, filled as samples arrive (update keeps no reference, so they are reused)."""
+        n = self.block
+        return dict(accel=np.empty((1, n, 3)), mag=np.empty((1, n, 3)), epm_position=np.empty((n, n_epms, 3)),
+                    epm_axis=np.empty((n, n_epms, 3)), mag_valid=np.empty((1, n), dtype=bool),
+                    accel_valid=np.empty((1, n), dtype=bool))
 
     def push(self, sample):
         self.account.received += 1
@@ -136,20 +173,17 @@ class PaperEKF:
             self.account.used += 1
             if sample.accel_saturated:
                 self.account.degrade("accelerometer saturated (field used, gravity not)")
-        self._buffer.append(sample)
-        if len(self._buffer) < self.block:
+        if self._buffers is None:
+            self._buffers = self._new_buffers(len(sample.epm_position))
+        b, k = self._buffers, self._filled
+        b["accel"][0, k], b["mag"][0, k] = sample.accel, sample.mag
+        b["epm_position"][k], b["epm_axis"][k] = sample.epm_position, sample.epm_axis
+        b["mag_valid"][0, k], b["accel_valid"][0, k] = not sample.mag_saturated, not sample.accel_saturated
+        self._filled += 1
+        if self._filled < self.block:
             return None
-        block, self._buffer = self._buffer, []
-        mag_valid = np.array([[not s.mag_saturated for s in block]])
-        accel_valid = np.array([[not s.accel_saturated for s in block]])
-        self.filter.update(
-            accel=np.array([[s.accel for s in block]]),
-            mag=np.array([[s.mag for s in block]]),
-            epm_position=np.array([s.epm_position for s in block]),
-            epm_axis=np.array([s.epm_axis for s in block]),
-            mag_valid=mag_valid,
-            accel_valid=accel_valid,
-        )
+        self._filled = 0
         f = self.filter
-        return Estimate(t=block[-1].t, rotation=f.rotation[0].copy(), position=f.position[0].copy(),
+        f.update(**b)
+        return Estimate(t=sample.t, rotation=f.rotation[0].copy(), position=f.position[0].copy(),
                         covariance=f.covariance[0].copy())
