@@ -147,17 +147,20 @@ class Scenario:
                 )
 
 
-def make_scenario(rig, n_epms, block, n_blocks, n_poses, seed, motion=None, errors="none"):
+def make_scenario(rig, n_epms, block, n_blocks, n_poses, seed, motion=None, errors="none", motion_start=0.0):
     """Random poses (``random_pose``), one random EPM path and one error draw, from ``seed``.
 
     ``seed`` is an int or a sequence of ints (numpy ``SeedSequence`` entropy). Poses,
     EPM path, sensor motion, rig errors and noise come from separate streams, so the
     same seed gives the same start poses whatever the EPM count, block size or motion.
-    The sensors follow ``motion`` (a ``MotionSpec``; static by default) from their
-    start poses; the run lasts n_blocks × block samples at the rig's rate.
+    The sensors stay at their start poses until ``motion_start`` s, then follow
+    ``motion`` (a ``MotionSpec``; static by default) with its clock starting there; the
+    run lasts n_blocks × block samples at the rig's rate.
     """
     if block < 1 or n_blocks < 1 or n_poses < 1:
         raise ValueError(f"need block, n_blocks and n_poses >= 1, got {block}, {n_blocks}, {n_poses}")
+    if motion_start < 0:
+        raise ValueError(f"motion_start must be >= 0 s, got {motion_start}")
     motion = motion or MotionSpec()
     pose_rng, path_rng, motion_rng, error_rng, noise = np.random.SeedSequence(seed).spawn(5)
     pose_rng, path_rng, motion_rng, error_rng = map(np.random.default_rng, (pose_rng, path_rng, motion_rng, error_rng))
@@ -167,7 +170,7 @@ def make_scenario(rig, n_epms, block, n_blocks, n_poses, seed, motion=None, erro
     position = np.array([p for _, p in starts])
     epm_position, epm_axis = random_epm_paths(rig, n_epms, n_samples, rig.rate, path_rng)
     if motion.kind != "static":
-        t = np.arange(n_samples) / rig.rate
+        t = np.maximum(np.arange(n_samples) / rig.rate - motion_start, 0.0)
         paths = [sensor_trajectory(t, r, p, motion, motion_rng) for r, p in starts]
         rotation = np.array([r for r, _ in paths])
         position = np.array([p for _, p in paths])

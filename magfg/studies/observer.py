@@ -34,7 +34,7 @@ class Params:
     m_values: tuple = (1, 2, 3, 4, 5, 6)
     n_values: tuple = (2, 5, 10, 20, 50, 100)
     budget: int = 4000  # EPM configurations before the final 150-step window (EKF)
-    smoother_poses: int = 10  # first poses also run through the smoother (0: none)
+    smoother_poses: int = 5  # first poses also run through the smoother (0: none)
     smoother_budget: int = 400  # the smoother's configuration budget (it converges within a few blocks)
     smoother_lag: float | None = None  # s; None: the smoother's default
     errors: str = "none"  # rig.toml error budget

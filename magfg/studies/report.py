@@ -11,6 +11,7 @@ import numpy as np
 from matplotlib.figure import Figure
 
 PAPER = "da Veiga et al., RA-L"
+TABLE_HEAD = "| Claim | Paper | magfg | Agrees? |"
 PAPER_STYLE = {"color": "black", "linestyle": ":", "linewidth": 1.2}  # marks the paper's value on figures
 
 
@@ -55,7 +56,7 @@ class StudyOutput:
     def write_report(self, title, comparison, sections):
         """report.md: a 'claim | paper | ours | agrees?' table, then free Markdown sections."""
         lines = [f"# {title}", "", f"Paper: {PAPER}. All units SI unless stated.", ""]
-        lines += ["| Claim | Paper | magfg | Agrees? |", "|---|---|---|---|"]
+        lines += [TABLE_HEAD, "|---|---|---|---|"]
         lines += [f"| {claim} | {paper} | {ours} | {verdict} |" for claim, paper, ours, verdict in comparison]
         for heading, text in sections:
             lines += ["", f"## {heading}", "", text.strip()]
@@ -71,3 +72,15 @@ def yes_no(ok):
 
 def percent(fraction):
     return f"{100.0 * fraction:.1f} %"
+
+
+def comparison_table(report_path):
+    """The 'claim | paper | magfg' table of a report.md written by ``StudyOutput``."""
+    lines = Path(report_path).read_text().splitlines()
+    start = lines.index(TABLE_HEAD)
+    rows = []
+    for line in lines[start:]:
+        if not line.startswith("|"):
+            break
+        rows.append(line)
+    return "\n".join(rows)

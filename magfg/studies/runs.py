@@ -9,6 +9,7 @@ Both return ``Traces``: per-step errors against the truth at the step's last sam
 """
 
 import importlib
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -22,6 +23,8 @@ from magfg.metrics import (
     position_error,
     trace_error,
 )
+
+SMOOTHER_PATIENCE = 12.0  # s without an estimate after which a smoother run is given up (longest spike + 4 s search)
 
 
 @dataclass
@@ -142,26 +145,37 @@ def smoother_class():
         return None
 
 
-def run_smoother(rig, scenario, pose, lag=None, n_blocks=None):
+def run_smoother(rig, scenario, pose, lag=None, n_blocks=None, patience=SMOOTHER_PATIENCE):
     """The fixed-lag smoother on sensor ``pose`` of ``scenario`` for its first ``n_blocks`` blocks.
 
     ``lag`` in s (None: the smoother's default). Returns ``Traces`` of one row, one step
     per block, scored against the truth at the block's last sample; a block after which
-    the smoother gives no estimate (still searching, or lost) scores NaN and out of tolerance.
+    the smoother gives no estimate (still searching, or lost) scores NaN and out of
+    tolerance. After ``patience`` s of data in a row without an estimate the run stops
+    and the remaining blocks score the same way: a search that has failed that long
+    (e.g. a rotating sensor the static initializer cannot fit) costs the initializer's
+    full search on every block and does not end.
     """
     localizer = smoother_class()(rig, scenario.epm_moment, block=scenario.block, lag=lag)
     n_blocks = scenario.n_blocks if n_blocks is None else min(n_blocks, scenario.n_blocks)
+    hopeless = math.ceil(patience * scenario.rate / scenario.block)  # blocks in a row without an estimate
     recorder = _Recorder(1, n_blocks)
     samples = scenario.samples(rig, pose)
+    without = 0
     for k in range(n_blocks):
+        if without >= hopeless:
+            recorder.missing(k)
+            continue
         for _ in range(scenario.block):
             estimate = localizer.push(next(samples))
         true_rotation, true_position = scenario.truth(scenario.block_slice(k).stop - 1)
         if estimate is None:
             recorder.missing(k)
+            without += 1
         else:
             recorder.record(k, true_rotation[pose:pose + 1], true_position[pose:pose + 1],
                             estimate.rotation[None], estimate.position[None])
+            without = 0
     return recorder.traces(np.zeros(1, dtype=bool))
 
 

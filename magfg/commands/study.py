@@ -1,0 +1,112 @@
+"""magfg study STUDY --out DIR: reproduce one of the paper's claims, or all of them.
+
+Each study writes summary.json, PNG figures and report.md (the paper's numbers beside
+ours) into --out; ``all`` writes each study into DIR/<study> and an index DIR/report.md.
+Chunk results are cached under DIR/cache, so a rerun or an interrupted run is cheap.
+"""
+
+import dataclasses
+import time
+from pathlib import Path
+
+from magfg.rig import load_rig
+from magfg.studies import conditioning, motion, observability, observer, observer10k
+from magfg.studies.parallel import BACKENDS, Execution
+from magfg.studies.report import comparison_table
+
+STUDIES = {
+    "observability": observability,
+    "conditioning": conditioning,
+    "observer": observer,
+    "observer10k": observer10k,
+    "motion": motion,
+}
+
+
+def _common(parser):
+    parser.add_argument("--out", type=Path, required=True,
+                        help="output directory: summary.json, figures, report.md; cache in OUT/cache")
+    parser.add_argument("--quick", action="store_true", help="small sizes: seconds instead of minutes (smoke tests)")
+    parser.add_argument("--seed", type=int, help="random seed (default 0)")
+    parser.add_argument("--jobs", type=int, default=-1, help="parallel workers, joblib's n_jobs (default -1: one per core)")
+    parser.add_argument("--backend", choices=BACKENDS, default="loky",
+                        help="joblib backend (default loky: local processes; dask or ray for a cluster)")
+    parser.add_argument("--address", help="dask scheduler or ray cluster address, with --backend dask|ray")
+    parser.add_argument("--fresh", action="store_true", help="recompute chunks even if cached")
+    parser.add_argument("--no-cache", action="store_true", help="neither read nor write OUT/cache")
+    parser.add_argument("--no-progress", action="store_true", help="no progress bars")
+
+
+def _sizes(parser, name):
+    """Options that override one study's parameters (dest = the Params field)."""
+    if name == "observability":
+        parser.add_argument("--trials", type=int, help="random draws per (m, n) (default 500)")
+        parser.add_argument("--search", type=int, help="pairs in the degeneracy search (default 20000)")
+    if name == "conditioning":
+        parser.add_argument("--grid", type=int, help="grid points per axis on each plane (default 21)")
+        parser.add_argument("--draws", type=int, help="configuration draws per (m, model) (default 5)")
+    if name in ("observer", "observer10k", "motion"):
+        parser.add_argument("--poses", type=int, help="random sensor poses")
+        parser.add_argument("--errors", help="rig.toml error budget (default none: noise and quantization only)")
+    if name in ("observer", "motion"):
+        parser.add_argument("--smoother-poses", dest="smoother_poses", type=int,
+                            help="poses also run through the fixed-lag smoother (default 5 for observer, 3 for motion; 0: none)")
+        parser.add_argument("--smoother-lag", dest="smoother_lag", type=float, help="smoother lag in s (default: its own)")
+    if name == "observer":
+        parser.add_argument("--budget", type=int, help="EKF configuration budget per (m, n) (default 4000)")
+    if name in ("observer10k", "motion"):
+        parser.add_argument("--iterations", type=int, help="EKF updates per pose")
+    if name == "motion":
+        parser.add_argument("--motion-start", dest="motion_start", type=float,
+                            help="s after which drifts begin and spikes start (default 40)")
+    if name == "observer10k":
+        parser.add_argument("--chunk", type=int, help="poses per parallel chunk (default 500)")
+        parser.add_argument("--diagnostics", type=int, help="poses per diagnostic variant (default 500; 0: none)")
+
+
+def configure(parser):
+    sub = parser.add_subparsers(dest="study", required=True, metavar="STUDY")
+    for name, module in STUDIES.items():
+        command = sub.add_parser(name, help=module.HELP, description=module.HELP)
+        _common(command)
+        _sizes(command, name)
+        command.set_defaults(study_names=[name])
+    command = sub.add_parser("all", help="Every study, each into OUT/<study>, and an index OUT/report.md.",
+                             description="Every study, each into OUT/<study>, and an index OUT/report.md.")
+    _common(command)
+    command.set_defaults(study_names=list(STUDIES))
+
+
+def params_for(module, args):
+    """The study's Params: QUICK or full defaults, overridden by the options given."""
+    params = module.QUICK if args.quick else module.Params()
+    fields = {f.name for f in dataclasses.fields(params)}
+    overrides = {k: v for k, v in vars(args).items() if k in fields and v is not None}
+    params = dataclasses.replace(params, **overrides)
+    if "errors" in fields:
+        load_rig().error_budget(params.errors)  # an unknown budget fails here, not in a worker
+    return params
+
+
+def execution_for(args, out):
+    return Execution(jobs=args.jobs, backend=args.backend, address=args.address,
+                     cache_dir=None if args.no_cache else out / "cache", fresh=args.fresh,
+                     progress=not args.no_progress)
+
+
+def run(args):
+    single = len(args.study_names) == 1
+    execution = execution_for(args, args.out)
+    index = ["# magfg paper studies", ""]
+    for name in args.study_names:
+        module = STUDIES[name]
+        out = args.out if single else args.out / name
+        start = time.perf_counter()
+        module.run(params_for(module, args), out, execution)
+        seconds = time.perf_counter() - start
+        print(f"magfg study {name}: {seconds:.1f} s, wrote {out / 'report.md'}")
+        index += [f"## [{name}]({name}/report.md) ({seconds:.0f} s)", "", comparison_table(out / "report.md"), ""]
+    if not single:
+        (args.out / "report.md").write_text("\n".join(index) + "\n")
+        print(f"magfg study all: index {args.out / 'report.md'}")
+    return 0
