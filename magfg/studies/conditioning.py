@@ -42,7 +42,7 @@ class Params:
     seed: int = 0
 
 
-QUICK = Params(grid=5, m_values=(1, 2), n_values=(2, 5, 20), draws=1)
+QUICK = Params(grid=5, m_values=(1, 2), n_values=(2, 20, 50), draws=1)
 
 
 def plane_points(rig, plane, grid):

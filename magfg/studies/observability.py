@@ -211,9 +211,11 @@ def _rank_by_n(sweep, params):
 def _plot(output, sweep, search, params):
     fig, (left, right) = figure(1, 2, width=11.0, height=4.2)
     m = 2 if 2 in params.m_values else params.m_values[0]
-    bins = np.linspace(-18, 0, 73)
+    floor = 1e-18  # exact zeros are drawn here
+    bins = np.linspace(np.log10(floor), 0, 73)
     for n in params.n_values[:4]:
-        left.hist(np.log10(sweep[(m, n)]["ratio"]), bins=bins, histtype="step", linewidth=1.5, label=f"n = {n}")
+        left.hist(np.log10(np.maximum(sweep[(m, n)]["ratio"], floor)), bins=bins, histtype="step", linewidth=1.5,
+                  label=f"n = {n}")
     left.axvline(np.log10(RANK_RTOL), color="red", linestyle="--", label=f"rank tolerance {RANK_RTOL:g}")
     left.set_xlabel("log10(σ6 / σ1) of whitened ∇_T O (dimensionless)")
     left.set_ylabel("count of random poses")
