@@ -13,6 +13,7 @@ COMMANDS = {
     "info": "Describe what a recording holds, in words.",
     "localize": "Estimate the sensor pose from a recording; write the estimate CSV.",
     "calibrate": "Fit Hall-sensor and accelerometer calibration from reference measurements.",
+    "study": "Reproduce the paper's studies (observability, conditioning, observers, motion) with figures.",
     "live": "Localize live from the I²C sensors (or emulated chips) and the arms' EPM poses.",
 }
 
