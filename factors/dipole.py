@@ -8,8 +8,6 @@ import numpy as np
 
 MU0_OVER_4PI = 1e-7  # T·m/A
 SINGULAR_DISTANCE = 1e-6  # m; closer than this to a dipole centre the model is undefined
-_EYE3 = np.eye(3)
-_EYE3.flags.writeable = False
 
 
 class SingularFieldError(ValueError):
@@ -33,17 +31,21 @@ def _dipole_terms(r, m):
         )
     inv_d2 = 1.0 / dist2
     inv_d3 = inv_d2 * np.sqrt(inv_d2)
+    three_inv_d2 = 3.0 * inv_d2
     r_dot_m = np.einsum("...i,...i->...", r, m)
-    along = (r_dot_m * inv_d2)[..., None] * r  # (r·m) r / |r|²
-    field = inv_d3[..., None] * (3.0 * along - m)
-    k5 = 3.0 * inv_d3 * inv_d2
-    return field, k5[..., None] * r, m - 2.5 * along, k5 * r_dot_m
+    along = (r_dot_m * three_inv_d2)[..., None] * r  # 3 (r·m) r / |r|²
+    field = inv_d3[..., None] * (along - m)
+    k5 = inv_d3 * three_inv_d2
+    return field, k5[..., None] * r, m - (5.0 / 6.0) * along, k5 * r_dot_m
 
 
 def _gradient(uh, c):
     """Gradient c I + U + Uᵀ (..., 3, 3) in T/m from U = u hᵀ (..., 3, 3) and c (...,), or their sums
     over dipoles; exactly symmetric."""
-    return uh + uh.swapaxes(-1, -2) + c[..., None, None] * _EYE3
+    gradient = uh + uh.swapaxes(-1, -2)
+    # A fresh C-contiguous array, so this reshape is a view and [..., ::4] its diagonal.
+    gradient.reshape(gradient.shape[:-2] + (9,))[..., ::4] += c[..., None]
+    return gradient
 
 
 def dipole_field_world(r, moment_vector):

@@ -3,8 +3,9 @@
 State: world-from-sensor pose T and its covariance P (6, 6) in the right-perturbation
 tangent ξ = [ω, v]. One update consumes a block of n samples (n EPM configurations):
 h = [|B_1| … |B_n|, B_1 … B_n, G] with B_i the sensor-frame field and G the unit up
-direction in the sensor frame (stacked here sample by sample, [|B_i|, B_i], then G). Prediction is the paper's static model, P ← P + Qn (the
-paper uses no gyro input); the update is T ← T·Exp(K ỹ), P̄ = P − K S Kᵀ, computed in the
+direction in the sensor frame (its rows are stacked here sample by sample, [|B_i|, B_i],
+then G). Prediction is the paper's static model, P ← P + Qn (the paper uses no gyro
+input); the update is T ← T·Exp(K ỹ), P̄ = P − K S Kᵀ, computed in the
 algebraically identical information form (P⁻¹ + Hᵀ R⁻¹ H)⁻¹ so that a block costs 6 × 6
 solves instead of a (4n + 3)-square one. Covariances are the paper's Table I, from rig.toml.
 
@@ -66,7 +67,9 @@ class BatchedEKF:
     def _weights(self, n):
         """Weights R⁻¹ (n + 1, 4) of the stacked rows for blocks of n samples (see ``update``)."""
         if n not in self._row_weights:
-            self._row_weights[n] = np.concatenate([np.tile(self._sample_weights, (n, 1)), self._gravity_weights[None]])
+            weights = np.concatenate([np.tile(self._sample_weights, (n, 1)), self._gravity_weights[None]])
+            weights.flags.writeable = False
+            self._row_weights[n] = weights
         return self._row_weights[n]
 
     def update(self, accel, mag, epm_position, epm_axis, mag_valid=None, accel_valid=None):
@@ -90,10 +93,26 @@ class BatchedEKF:
                                                          self.epm_moment)  # (P, n, 3) T, (P, n, 3, 3) T/m
         field = field_world @ R  # sensor frame, Rᵀ B (rows)
         gradient = (gradient_world.reshape(n_poses, n, 9) @ _congruence(R)).reshape(n_poses, n, 3, 3)  # Rᵀ (dB/dp) R
+        Hy, weight = self._rows(R, field, gradient, accel, mag, mag_valid, accel_valid)
+        posterior, step = self._information_step(Hy, weight)
+        new_rotation, new_position = se3_retract(R, self.position, step)
+        if frozen:
+            new_rotation = np.where(active[:, None, None], new_rotation, self.rotation)
+            new_position = np.where(active[:, None], new_position, self.position)
+            posterior = np.where(active[:, None, None], posterior, self.covariance)
+        self.rotation, self.position, self.covariance = new_rotation, new_position, posterior
+        self._mark_diverged(epm_position)
 
-        # The paper's h, stacked in n + 1 blocks of 4 rows: sample i gives [|B_i|, B_i], and the
-        # gravity block [padding, G] (a zero row of zero weight keeps the blocks alike). One array
-        # holds the n + 1 predicted vectors, then the n + 1 measured ones (mag, Σ valid accel).
+    def _rows(self, R, field, gradient, accel, mag, mag_valid, accel_valid):
+        """[H | ỹ] (P, 4 (n + 1), 7) and the row weights R⁻¹ (P, 4 (n + 1), 1) of the paper's h.
+
+        h is stacked in n + 1 blocks of 4 rows: sample i gives [|B_i|, B_i] (field and gradient in
+        the sensor frame, T and T/m), the gravity block [padding, G] (a zero row of zero weight
+        keeps the blocks alike). Columns 0-5 are H with respect to [ω, v] (see factors.models),
+        column 6 the innovation, so that one product gives both HᵀR⁻¹H and HᵀR⁻¹ỹ.
+        """
+        n_poses, n = mag.shape[:2]
+        # The n + 1 predicted vectors, then the n + 1 measured ones (mag, Σ valid accel): one norm call.
         vectors = np.concatenate([field, (self.up_world @ R)[:, None], mag, accel_valid[:, None, :] @ accel], axis=1)
         norms = np.sqrt(np.einsum("pbi,pbi->pb", vectors, vectors))
         predicted, measured = vectors[:, :n + 1], vectors[:, n + 1:]
@@ -102,29 +121,23 @@ class BatchedEKF:
         np.divide(measured[:, n], measured_norm[:, n, None], out=measured[:, n], where=gravity_ok[:, None])
         valid = np.concatenate([mag_valid, gravity_ok[:, None]], axis=1)  # (P, n + 1)
         weight = (valid[..., None] * self._weights(n)).reshape(n_poses, -1, 1)
-        # [H | ỹ]: 6 columns of H with respect to [ω, v] (see factors.models), and the innovation as
-        # a 7th column so that one product gives both HᵀR⁻¹H and HᵀR⁻¹ỹ.
         Hy = np.zeros((n_poses, n + 1, 4, 7))
-        np.einsum("pni,pnij->pnj", field / predicted_norm[:, :n, None], gradient, out=Hy[:, :n, 0, 3:6])  # ∂|B|/∂v
+        Hy[:, :n, 0, 3:6] = np.einsum("pni,pnij->pnj", field / predicted_norm[:, :n, None], gradient)  # ∂|B|/∂v
         Hy[..., 1:, :3] = hat(predicted)
         Hy[:, :n, 1:, 3:6] = gradient
         np.subtract(measured_norm, predicted_norm, out=Hy[..., 0, 6])
         np.subtract(measured, predicted, out=Hy[..., 1:, 6])
-        Hy = Hy.reshape(n_poses, 4 * (n + 1), 7)
+        return Hy.reshape(n_poses, 4 * (n + 1), 7), weight
+
+    def _information_step(self, Hy, weight):
+        """Posterior covariance (P, 6, 6) and step K ỹ (P, 6) from [H | ỹ] and row weights (see ``_rows``)."""
         HtW = (Hy[..., :6] * weight).swapaxes(-1, -2)  # Hᵀ R⁻¹ (rows left out have zero weight)
         information = HtW @ Hy  # [HᵀR⁻¹H | HᵀR⁻¹ỹ]
         prior = self.covariance + self.process_noise
         # (P⁻¹ + HᵀR⁻¹H)⁻¹ = P (I + HᵀR⁻¹H P)⁻¹: one 6 × 6 inverse per pose.
         posterior = prior @ np.linalg.inv(_EYE6 + information[..., :6] @ prior)
         posterior = 0.5 * (posterior + posterior.swapaxes(-1, -2))
-        step = (posterior @ information[..., 6:])[..., 0]  # K ỹ
-        new_rotation, new_position = se3_retract(R, self.position, step)
-        if frozen:
-            new_rotation = np.where(active[:, None, None], new_rotation, self.rotation)
-            new_position = np.where(active[:, None], new_position, self.position)
-            posterior = np.where(active[:, None, None], posterior, self.covariance)
-        self.rotation, self.position, self.covariance = new_rotation, new_position, posterior
-        self._mark_diverged(epm_position)
+        return posterior, (posterior @ information[..., 6:])[..., 0]
 
     def _mark_diverged(self, epm_position):
         """Freeze filters whose position is non-finite, too far out, or at an EPM of the last sample."""
