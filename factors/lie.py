@@ -19,6 +19,7 @@ _EYE3.flags.writeable = False
 _HAT_BASIS = np.zeros((3, 9))
 for _k, (_i, _j) in enumerate([(2, 1), (0, 2), (1, 0)]):
     _HAT_BASIS[_k, 3 * _i + _j], _HAT_BASIS[_k, 3 * _j + _i] = 1.0, -1.0
+del _k, _i, _j
 _HAT_BASIS_OMEGA = np.concatenate([_HAT_BASIS, np.zeros((3, 9))])  # [ω]× from ξ = [ω, v]: ξ @ this
 _HAT_BASIS.flags.writeable = _HAT_BASIS_OMEGA.flags.writeable = False
 
