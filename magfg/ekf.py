@@ -179,13 +179,7 @@ class PaperEKF:
                     accel_valid=np.empty((1, n), dtype=bool))
 
     def push(self, sample):
-        self.account.received += 1
-        if sample.mag_saturated:
-            self.account.drop("magnetometer saturated")
-        else:
-            self.account.used += 1
-            if sample.accel_saturated:
-                self.account.degrade("accelerometer saturated (field used, gravity not)")
+        self.account.record(sample)
         if self._buffers is None:
             self._buffers = self._new_buffers(len(sample.epm_position))
         b, k = self._buffers, self._filled
