@@ -60,8 +60,8 @@ def _sizes(parser, name):
         parser.add_argument("--motion-start", dest="motion_start", type=float,
                             help="s after which drifts begin and spikes start (default 40)")
     if name == "observer10k":
-        parser.add_argument("--chunk", type=int, help="poses per parallel chunk (default 500)")
-        parser.add_argument("--diagnostics", type=int, help="poses per diagnostic variant (default 500; 0: none)")
+        parser.add_argument("--chunk", type=int, help="poses per parallel chunk (default 1000)")
+        parser.add_argument("--diagnostics", type=int, help="poses per diagnostic variant (default 300; 0: none)")
 
 
 def configure(parser):

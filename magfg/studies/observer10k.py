@@ -39,10 +39,10 @@ TRACES_SHOWN = 60
 class Params:
     poses: int = 10_000
     iterations: int = 500  # EKF updates K; convergence by step K − 150 is detectable
-    chunk: int = 500  # poses per chunk (one EPM path each)
+    chunk: int = 1000  # poses per chunk (one EPM path each)
     n_epms: int = 2
     block: int = 20
-    diagnostics: int = 500  # poses per diagnostic variant (0: none)
+    diagnostics: int = 300  # poses per diagnostic variant (0: none)
     errors: str = "none"
     seed: int = 0
 
