@@ -174,9 +174,7 @@ def _plot_curves(output, medians, params):
 
 
 def _claim_row(summary, key, model, scaling):
-    claim = summary["claims"][model][scaling].get(key)
-    if claim is None:
-        return "not in sweep", "n/a"
+    claim = summary["claims"][model][scaling][key]
     if "per_n" in claim:
         values = np.array(list(claim["per_n"].values()))
         ends = ", ".join(f"n={k}: {v:.2f}" for k, v in claim["per_n"].items() if k in ("2", "20", list(claim["per_n"])[-1]))
@@ -200,6 +198,8 @@ def _write_report(output, summary, params):
                 ("n20_over_nmax", f"plateau near n = 20: N_c(n=20)/N_c(n={params.n_values[-1]}) per m {label}",
                  f"≈ 1 (we test ≤ {PLATEAU_RATIO})"),
             ):
+                if key not in summary["claims"][model][scaling]:
+                    continue  # the sweep lacks the m or n values this claim needs
                 ours, verdict = _claim_row(summary, key, model, scaling)
                 comparison.append((claim, paper, ours, verdict))
     med = summary["median_condition_number"]
