@@ -193,7 +193,10 @@ def test_small_motion_study_compares_with_its_static_baseline(rig, tmp_path):
     params = dataclasses.replace(motion.QUICK, poses=6, smoother_poses=0)
     summary = motion.run(params, tmp_path, SEQUENTIAL)
     effects = summary["effects"]["ekf"]
-    assert effects[0]["family"] == "static" and effects[0]["kept_fraction"] in (1.0, None)
+    static = effects[0]
+    assert static["family"] == "static" and static["settled_fraction"] > 0
+    assert static["kept_fraction"] == 1.0 and static["harmless"]
+    assert all(0.0 <= e["kept_fraction"] <= 1.0 for e in effects)
     assert [e["family"] for e in effects[1:]] == ["linear", "linear", "angular", "spike 50 mm"]
     assert summary["smoother"].startswith(("disabled", "not available"))
     with pytest.raises(ValueError, match="settling window"):

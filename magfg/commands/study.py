@@ -37,31 +37,33 @@ def _common(parser):
     parser.add_argument("--no-progress", action="store_true", help="no progress bars")
 
 
-def _sizes(parser, name):
-    """Options that override one study's parameters (dest = the Params field)."""
-    if name == "observability":
-        parser.add_argument("--trials", type=int, help="random draws per (m, n) (default 500)")
-        parser.add_argument("--search", type=int, help="pairs in the degeneracy search (default 20000)")
-    if name == "conditioning":
-        parser.add_argument("--grid", type=int, help="grid points per axis on each plane (default 21)")
-        parser.add_argument("--draws", type=int, help="configuration draws per (m, model) (default 5)")
-    if name in ("observer", "observer10k", "motion"):
-        parser.add_argument("--poses", type=int, help="random sensor poses")
-        parser.add_argument("--errors", help="rig.toml error budget (default none: noise and quantization only)")
-    if name in ("observer", "motion"):
-        parser.add_argument("--smoother-poses", dest="smoother_poses", type=int,
-                            help="poses also run through the fixed-lag smoother (default 5 for observer, 3 for motion; 0: none)")
-        parser.add_argument("--smoother-lag", dest="smoother_lag", type=float, help="smoother lag in s (default: its own)")
-    if name == "observer":
-        parser.add_argument("--budget", type=int, help="EKF configuration budget per (m, n) (default 4000)")
-    if name in ("observer10k", "motion"):
-        parser.add_argument("--iterations", type=int, help="EKF updates per pose")
-    if name == "motion":
-        parser.add_argument("--motion-start", dest="motion_start", type=float,
-                            help="s after which drifts begin and spikes start (default 40)")
-    if name == "observer10k":
-        parser.add_argument("--chunk", type=int, help="poses per parallel chunk (default 1000)")
-        parser.add_argument("--diagnostics", type=int, help="poses per diagnostic variant (default 300; 0: none)")
+# Options that override a study's parameters: flag -> (Params field, type, help). Defaults come from Params.
+SIZE_OPTIONS = {
+    "--trials": ("trials", int, "random draws per (m, n)"),
+    "--search": ("search", int, "pairs in the degeneracy search"),
+    "--grid": ("grid", int, "grid points per axis on each plane"),
+    "--draws": ("draws", int, "configuration draws per (m, model)"),
+    "--poses": ("poses", int, "random sensor poses"),
+    "--errors": ("errors", str, "rig.toml error budget ('none': noise and quantization only)"),
+    "--budget": ("budget", int, "EKF configuration budget per (m, n) before the 150-step window"),
+    "--iterations": ("iterations", int, "EKF updates per pose"),
+    "--chunk": ("chunk", int, "poses per parallel chunk"),
+    "--diagnostics": ("diagnostics", int, "poses per diagnostic variant (0: none)"),
+    "--motion-start": ("motion_start", float, "s after which drifts begin and spikes start"),
+    "--smoother-poses": ("smoother_poses", int, "poses also run through the fixed-lag smoother (0: none)"),
+    "--smoother-lag": ("smoother_lag", float, "smoother lag in s (default: the smoother's own)"),
+}
+
+
+def _sizes(parser, module):
+    """The SIZE_OPTIONS that ``module.Params`` has, with its full and --quick defaults in the help."""
+    full, quick = module.Params(), module.QUICK
+    for flag, (field, kind, text) in SIZE_OPTIONS.items():
+        if hasattr(full, field):
+            default = getattr(full, field)
+            if default is not None:
+                text += f" (default {default}; --quick: {getattr(quick, field)})"
+            parser.add_argument(flag, dest=field, type=kind, help=text)
 
 
 def configure(parser):
@@ -69,7 +71,7 @@ def configure(parser):
     for name, module in STUDIES.items():
         command = sub.add_parser(name, help=module.HELP, description=module.HELP)
         _common(command)
-        _sizes(command, name)
+        _sizes(command, module)
         command.set_defaults(study_names=[name])
     command = sub.add_parser("all", help="Every study, each into OUT/<study>, and an index OUT/report.md.",
                              description="Every study, each into OUT/<study>, and an index OUT/report.md.")

@@ -26,7 +26,7 @@ from magfg.sensor_motion import MotionSpec
 from magfg.studies.batched_sim import make_scenario
 from magfg.studies.parallel import Execution, run_chunks
 from magfg.studies.report import PAPER_STYLE, StudyOutput, figure, percent, yes_no
-from magfg.studies.runs import SMOOTHER_PATIENCE, Traces, run_ekf, run_smoother, smoother_class
+from magfg.studies.runs import SMOOTHER_PATIENCE, Traces, finite_median, run_ekf, run_smoother, smoother_class
 
 HELP = "Tolerance of the EKF (and the smoother) to slow sensor drift and short spikes."
 HARMLESS = 0.95  # share of the static baseline's settled sensors that must stay settled
@@ -98,16 +98,10 @@ def _effects(outcomes, listed):
         effects.append({
             "family": family, "value": value, "settled_fraction": float(o["settled"].mean()),
             "kept_fraction": float(kept), "harmless": bool(kept >= HARMLESS),
-            "median_final_position_error": _median(o["final_position_error"][baseline]),
-            "median_final_trace_error": _median(o["final_trace_error"][baseline]),
+            "median_final_position_error": finite_median(o["final_position_error"][baseline]),
+            "median_final_trace_error": finite_median(o["final_trace_error"][baseline]),
         })
     return effects
-
-
-def _median(values):
-    """Median of the finite values, None if there are none (e.g. no estimate at the finish)."""
-    values = values[np.isfinite(values)]
-    return float(np.median(values)) if len(values) else None
 
 
 def _limits(effects):

@@ -279,7 +279,12 @@ def _write_report(output, summary, params):
         f"disagreement) = {s['spearman_ratio_vs_disagreement']:.2f}; worst σ6/σ1 = {s['worst'][0]['sigma_ratio']:.1e} "
         f"(disagreement {s['worst'][0]['shift_disagreement']:.1e}, fields {s['worst'][0]['angle_between_fields_deg']:.0f}° apart)"
         for model, s in search.items())
-    ranges = "\n".join(f"- {k}: σ6/σ1 in [{lo:.1e}, {hi:.1e}]" for k, (lo, hi) in summary["sigma_ratio_range"].items())
+    ranges = summary["sigma_ratio_range"]
+    head = " | ".join(f"n = {n} ({'largest' if n == 1 else 'smallest'})" for n in params.n_values)
+    table = [f"| m | {head} |", "|---" * (len(params.n_values) + 1) + "|"]
+    for m in params.m_values:
+        cells = [ranges[f"m={m},n={n}"][1 if n == 1 else 0] for n in params.n_values]
+        table.append(f"| {m} | " + " | ".join(f"{v:.1e}" for v in cells) + " |")
     sections = [
         ("Method", f"""
 ∇_T O is the stacked analytic Jacobian of h = [|B_1|..|B_n|, B_1..B_n, G] (factors.field_norm,
@@ -288,7 +293,11 @@ random poses (uniform in the workspace, uniform orientation) per (m, n), with n 
 configurations on the rig's planes. Rank = number of singular values of the whitened matrix
 R^(-1/2) ∇_T O (rows divided by the paper's Table I standard deviations) above {RANK_RTOL:g} × σ_max.
 The unwhitened matrix gives the same ranks (summary.json `raw_rank_counts`)."""),
-        ("Separation of the numerical zero", "Whitened σ6/σ1 per (m, n), min and max over trials:\n\n" + ranges),
+        ("Separation of the numerical zero", f"""
+Whitened σ6/σ1 over the trials: the largest for n = 1 (a numerical zero) and the smallest for n ≥ 2
+(a genuine direction); the rank tolerance {RANK_RTOL:g} lies between them.
+
+""" + "\n".join(table)),
         ("Degenerate configurations (n = 2, m = 2)", f"""
 The null direction for n = 1 is a rotation α about gravity combined with the position shift −α w,
 w = ∇B⁻¹(B × u) (world frame, m/rad): it leaves G, B and |B| unchanged to first order. With n ≥ 2 the

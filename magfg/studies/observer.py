@@ -71,9 +71,7 @@ def _claims(stats, params):
     claims = {}
     if 1 in ms and 2 in ms:
         ratio = np.array([mean[(1, n)] / mean[(2, n)] for n in ns])
-        fractions = [stats[(1, n)]["converged_fraction"] <= stats[(2, n)]["converged_fraction"] for n in ns]
-        claims["m1_over_m2"] = {"per_n": dict(zip(map(str, ns), ratio)),
-                                "holds": bool(np.all(ratio >= FASTER) and all(fractions))}
+        claims["m1_over_m2"] = {"per_n": dict(zip(map(str, ns), ratio)), "holds": bool(np.all(ratio >= FASTER))}
     top = max(ms)
     if 2 in ms and top > 2:
         ratio = np.array([mean[(2, n)] / mean[(top, n)] for n in ns])

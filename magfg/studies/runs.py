@@ -179,6 +179,12 @@ def run_smoother(rig, scenario, pose, lag=None, n_blocks=None, patience=SMOOTHER
     return recorder.traces(np.zeros(1, dtype=bool))
 
 
+def finite_median(values):
+    """Median of the finite values (e.g. skipping steps without an estimate), None if there are none."""
+    values = np.asarray(values)[np.isfinite(values)]
+    return float(np.median(values)) if len(values) else None
+
+
 def summarize(outcome, block):
     """Headline numbers of one ``Traces.outcome()`` for blocks of ``block`` samples.
 
@@ -194,6 +200,6 @@ def summarize(outcome, block):
         "diverged_fraction": float(outcome["diverged"].mean()),
         "mean_configurations": float(configurations.mean()) if converged.any() else None,
         "median_configurations": float(np.median(configurations)) if converged.any() else None,
-        "median_final_position_error": float(np.nanmedian(outcome["final_position_error"])),
-        "median_final_trace_error": float(np.nanmedian(outcome["final_trace_error"])),
+        "median_final_position_error": finite_median(outcome["final_position_error"]),
+        "median_final_trace_error": finite_median(outcome["final_trace_error"]),
     }
