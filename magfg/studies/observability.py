@@ -26,7 +26,7 @@ from factors import field_in_sensor, field_norm, gravity_direction, summed_field
 from magfg.rig import load_rig
 from magfg.sensor_motion import random_pose
 from magfg.studies.configurations import configurations, independent_configurations
-from magfg.studies.report import PAPER_STYLE, StudyOutput, figure, yes_no
+from magfg.studies.report import StudyOutput, figure, yes_no
 
 RANK_RTOL = 1e-8  # singular values below this fraction of the largest count as zero (whitened matrix)
 
