@@ -237,6 +237,8 @@ def _write_report(output, s, params):
         (f"orientation converged before {limit} iterations", "100 % (before 1000)",
          percent(s["orientation_converged_before_fraction"]), yes_no(s["orientation_converged_before_fraction"] >= 1.0)),
     ]
+    steps = "; ".join(f"{kind} " + ("–" if q is None else "/".join(f"{v:.0f}" for v in q.values()))
+                      for kind, q in s["convergence_step_percentiles"].items())
     d = s["diagnostics"]
     why = "\n".join(f"- {k}: {percent(v)}" for k, v in d.items() if isinstance(v, float))
     angles = ", ".join(f"{k}: {'–' if v is None else percent(v)}" for k, v in d["converged_by_start_angle"].items())
@@ -251,7 +253,7 @@ n = {params.block}, K = {s['iterations']} EKF iterations, sensor noise and quant
 - converged (paper's criterion): {percent(s['converged_fraction'])}; diverged (EKF gave up): {percent(s['diverged_fraction'])}
 - below 1 mm at finish: {percent(s['below_1mm_fraction'])} of all poses, {percent(s['below_1mm_fraction_of_converged'] or 0.0)} of the converged
 - converged in position: {percent(s['position_converged_fraction'])}, in orientation: {percent(s['orientation_converged_fraction'])}
-- convergence step percentiles (50/90/99/100): {s['convergence_step_percentiles']}
+- convergence step k, percentiles 50/90/99/100 of the converged: {steps}
 - median final error of converged poses: {1e3 * (s['median_final_position_error_converged'] or np.nan):.3f} mm, e_R = {s['median_final_trace_error_converged'] or np.nan:.2e}"""),
         ("Where we differ, and why", f"""
 The paper reports that every pose converged and 95.0 % ended below 1 mm. We keep the paper's EKF and
