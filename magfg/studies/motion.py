@@ -11,8 +11,10 @@ in simulation, convergence from T0 = I is so sensitive that any change to the tr
 (even 0.01 mm/s of drift) reshuffles which poses converge, which would hide the effect
 of the motion itself.
 A sensor is *settled* when the paper's tolerance (every axis within 5 mm of the moving
-truth, e_R < 0.1) holds over the last 150 EKF steps. A motion is *harmless* when at
-least ``HARMLESS`` of the sensors settled in the static baseline are still settled.
+truth, e_R < 0.1) holds over the last 150 EKF steps. The reference set is the sensors
+that, in the static baseline, converged (paper's criterion) before the motion starts and
+are settled at the end; a motion is *harmless* when at least ``HARMLESS`` of them are
+still settled with it.
 """
 
 import time
@@ -29,7 +31,7 @@ from magfg.studies.report import PAPER_STYLE, StudyOutput, figure, percent, yes_
 from magfg.studies.runs import SMOOTHER_PATIENCE, Traces, finite_median, run_ekf, run_smoother, smoother_class
 
 HELP = "Tolerance of the EKF (and the smoother) to slow sensor drift and short spikes."
-HARMLESS = 0.95  # share of the static baseline's settled sensors that must stay settled
+HARMLESS = 0.95  # share of the reference sensors (see the module docstring) that must stay settled
 PAPER = {"linear_mm_s": 0.1, "angular_deg_s": 2.0, "spikes": {"50": 4.0, "100": 2.0}}  # harmless up to these
 
 
@@ -89,14 +91,20 @@ def _smoother_case(rig, motion, poses, iterations, n_epms, block, seed, errors, 
     return Traces.concatenate([run_smoother(rig, scenario, pose, lag) for pose in range(smoother_poses)]).outcome()
 
 
-def _effects(outcomes, listed):
-    """Per case: share of the baseline's settled sensors still settled, and their median final errors."""
-    baseline = outcomes[0]["settled"]
+def _effects(outcomes, listed, start_block):
+    """Per case: share of the reference sensors still settled, and their median final errors.
+
+    Reference: converged in the static baseline by block ``start_block`` (before any
+    motion) and settled there at the end.
+    """
+    static = outcomes[0]
+    baseline = static["settled"] & (static["converged_step"] > 0) & (static["converged_step"] <= start_block)
     effects = []
     for (family, value, _), o in zip(listed, outcomes):
         kept = o["settled"][baseline].mean() if baseline.any() else np.nan
         effects.append({
-            "family": family, "value": value, "settled_fraction": float(o["settled"].mean()),
+            "family": family, "value": value, "reference": int(baseline.sum()),
+            "settled_fraction": float(o["settled"].mean()),
             "kept_fraction": float(kept), "harmless": bool(kept >= HARMLESS),
             "median_final_position_error": finite_median(o["final_position_error"][baseline]),
             "median_final_trace_error": finite_median(o["final_trace_error"][baseline]),
@@ -127,8 +135,9 @@ def run(params, out_dir, execution=None):
     listed = cases(params)
     base = dict(rig=rig, poses=params.poses, iterations=params.iterations, n_epms=params.n_epms, block=params.block,
                 seed=params.seed, errors=params.errors, motion_start=params.motion_start)
+    start_block = int(params.motion_start * rig.rate // params.block)
     results = {"ekf": _effects(run_chunks(_ekf_case, [dict(base, motion=m) for _, _, m in listed], execution,
-                                          desc="motion EKF"), listed)}
+                                          desc="motion EKF"), listed, start_block)}
     if smoother_class() is None:
         smoother_state = "not available (import magfg.smoother failed)"
     elif params.smoother_poses <= 0:
@@ -137,7 +146,8 @@ def run(params, out_dir, execution=None):
         smoother_state = "ran"
         tasks = [dict(base, motion=m, smoother_poses=min(params.smoother_poses, params.poses), lag=params.smoother_lag)
                  for _, _, m in listed]
-        results["smoother"] = _effects(run_chunks(_smoother_case, tasks, execution, desc="motion smoother"), listed)
+        results["smoother"] = _effects(run_chunks(_smoother_case, tasks, execution, desc="motion smoother"), listed,
+                                       start_block)
     output = StudyOutput(out_dir)
     _plot(output, results, params)
     summary = {
@@ -145,7 +155,9 @@ def run(params, out_dir, execution=None):
         "effects": results,
         "harmless_up_to": {name: _limits(effects) for name, effects in results.items()},
         "smoother": smoother_state,
-        "harmless_rule": f"at least {HARMLESS:.0%} of the static baseline's settled sensors still settled",
+        "harmless_rule": f"at least {HARMLESS:.0%} of the reference sensors (static: converged before the motion "
+                         f"starts, settled at the end) still settled",
+        "reference_poses": {name: effects[0]["reference"] for name, effects in results.items()},
         "paper_harmless_up_to": PAPER,
         "rate": rig.rate,
         "params": asdict(params),
@@ -187,7 +199,7 @@ def _plot(output, results, params):
             axes[row, 2].axvline(limit, **PAPER_STYLE)
         axes[0, 2].text(limit, 0.02, f" paper: {int(size) // 10} cm\n harmless ≤ {limit:g} s", fontsize=7)
     for col in range(3):
-        axes[0, col].set_ylabel("share of static-settled poses still settled")
+        axes[0, col].set_ylabel("share of reference poses still settled")
         axes[0, col].set_ylim(-0.02, 1.05)
         axes[0, col].axhline(HARMLESS, color="red", linewidth=0.8, linestyle="--", label=f"harmless ≥ {HARMLESS:.0%}")
         axes[1, col].set_ylabel("median final position error (mm)")
@@ -241,7 +253,8 @@ def _write_report(output, summary, params):
 n = {params.block}, {params.iterations} EKF iterations ({params.iterations * params.block / summary['rate']:g} s at {summary['rate']:g} Hz); every motion
 begins at {params.motion_start:g} s (see below). Values: linear drift in mm/s, angular drift in °/s, spike duration in s.
 "settled": within the paper's tolerance of the moving truth over the last 150 steps; "kept": settled
-among the poses settled in the static baseline; harmless: kept ≥ {HARMLESS:.0%}. Smoother: {summary['smoother']};
+among the reference poses (static baseline: converged before {params.motion_start:g} s and settled at the end;
+{summary['reference_poses']} of them); harmless: kept ≥ {HARMLESS:.0%}. Smoother: {summary['smoother']};
 a smoother run that gives no estimate for {SMOOTHER_PATIENCE:g} s of data in a row is stopped and its remaining
 blocks count as no estimate (out of tolerance)."""),
         *tables,
