@@ -3,7 +3,8 @@
 The pose chain is the smoother's (one key per block, random-walk between factors). A
 recording declared static is the chain's limit of zero process noise: every block's
 factors on one pose, the exact maximum-likelihood solution for a sensor that did not move. The chain starts from a global fix on the first blocks (no prior),
-found by ``GlobalInitializer`` on a growing window until it succeeds.
+found by ``GlobalInitializer`` on the first block, then on a growing window (at most
+``init_window`` seconds of the latest blocks) until it succeeds.
 """
 
 from dataclasses import dataclass
@@ -31,7 +32,7 @@ class BatchResult:
 
 
 def batch_refine(recording, rig, block=None, static=False, stacked=True, with_norm=False, robust=None,
-                 init_seconds=1.0, covariances=True, process_noise_scale=1.0, initializer=None):
+                 init_window=4.0, covariances=True, process_noise_scale=1.0, initializer=None):
     """Smoothed pose and covariance for every block of ``recording``.
 
     Raises ValueError naming the reason when no fix can be found in the whole recording.
@@ -43,10 +44,9 @@ def batch_refine(recording, rig, block=None, static=False, stacked=True, with_no
         raise ValueError(f"the recording has {recording.n_samples} samples, fewer than one block of {block}")
     initializer = initializer or GlobalInitializer(rig, recording.epm_moment)
     noise = graph_noise(rig)
-    first = max(1, int(np.ceil(init_seconds * rig.rate / block)))
-    init = None
-    for count in range(first, len(blocks) + 1):
-        init = initializer.solve(blocks[max(0, count - 4 * first):count])
+    window = max(1, int(round(init_window * rig.rate / block)))  # blocks, as the smoother's search
+    for count in range(1, len(blocks) + 1):
+        init = initializer.solve(blocks[max(0, count - window):count])
         if init.ok:
             break
     if not init.ok:
