@@ -40,7 +40,7 @@ def draw_errors(budget, n_epms, rng):
     )
 
 
-def _quantize_and_saturate(value, lsb, full_range):
+def quantize_and_saturate(value, lsb, full_range):
     """Round to the LSB and clip at ±range; returns (reading, saturated (N,) bool)."""
     saturated = np.any(np.abs(value) >= full_range, axis=-1)
     reading = np.clip(np.round(value / lsb) * lsb, -full_range, full_range)
@@ -63,6 +63,6 @@ def read_sensors(rig, rotation, position, epm_position, epm_axis, epm_moment, er
     mag = mag_true + rig.magnetometer.noise * rng.normal(size=mag_true.shape)
     specific_force = np.einsum("nji,j->ni", rotation, -rig.gravity_world) + errors.accel_bias
     accel = specific_force + rig.imu.accel_noise * rng.normal(size=specific_force.shape)
-    mag, mag_saturated = _quantize_and_saturate(mag, rig.magnetometer.lsb, rig.magnetometer.range)
-    accel, accel_saturated = _quantize_and_saturate(accel, rig.imu.accel_lsb, rig.imu.accel_range)
+    mag, mag_saturated = quantize_and_saturate(mag, rig.magnetometer.lsb, rig.magnetometer.range)
+    accel, accel_saturated = quantize_and_saturate(accel, rig.imu.accel_lsb, rig.imu.accel_range)
     return {"accel": accel, "mag": mag, "mag_saturated": mag_saturated, "accel_saturated": accel_saturated}

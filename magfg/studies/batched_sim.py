@@ -17,7 +17,7 @@ import numpy as np
 from factors.dipole import MU0_OVER_4PI
 from magfg.epm_paths import random_epm_paths
 from magfg.sample import Sample
-from magfg.sensor_model import _quantize_and_saturate, draw_errors
+from magfg.sensor_model import draw_errors, quantize_and_saturate
 from magfg.sensor_motion import MotionSpec, random_pose, sensor_trajectory
 
 
@@ -80,8 +80,8 @@ def read_shared_path(rig, rotation, position, epm_position, epm_axis, epm_moment
     specific_force = np.stack(_to_sensor(rotation, at_rest), axis=-1)
     mag = field_sensor @ errors.hall_matrix.T + errors.hall_offset + rig.magnetometer.noise * mag_noise
     accel = specific_force + errors.accel_bias + rig.imu.accel_noise * accel_noise
-    mag, mag_saturated = _quantize_and_saturate(mag, rig.magnetometer.lsb, rig.magnetometer.range)
-    accel, accel_saturated = _quantize_and_saturate(accel, rig.imu.accel_lsb, rig.imu.accel_range)
+    mag, mag_saturated = quantize_and_saturate(mag, rig.magnetometer.lsb, rig.magnetometer.range)
+    accel, accel_saturated = quantize_and_saturate(accel, rig.imu.accel_lsb, rig.imu.accel_range)
     return {"accel": accel, "mag": mag, "mag_saturated": mag_saturated, "accel_saturated": accel_saturated}
 
 
