@@ -2,7 +2,6 @@
 
 import argparse
 import io
-import json
 import os
 import socket
 import threading
