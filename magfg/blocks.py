@@ -63,15 +63,18 @@ def blocks_of(recording, block_size, account=None):
     return blocks
 
 
-def concatenate_blocks(blocks):
-    """All configurations of several blocks as one (mag, epm_position, epm_axis, up_sensor, accel_count)."""
-    mag = np.concatenate([b.mag for b in blocks])
-    epm_position = np.concatenate([b.epm_position for b in blocks])
-    epm_axis = np.concatenate([b.epm_axis for b in blocks])
+def merge_blocks(blocks):
+    """Several blocks as one ``Block``: all their configurations, the count-weighted mean up direction."""
     weighted = [b.up_sensor * b.accel_count for b in blocks if b.accel_count]
-    count = sum(b.accel_count for b in blocks)
     up = None
     if weighted:
         total = np.sum(weighted, axis=0)
         up = total / np.linalg.norm(total)
-    return mag, epm_position, epm_axis, up, count
+    return Block(
+        t=blocks[-1].t,
+        mag=np.concatenate([b.mag for b in blocks]),
+        epm_position=np.concatenate([b.epm_position for b in blocks]),
+        epm_axis=np.concatenate([b.epm_axis for b in blocks]),
+        up_sensor=up,
+        accel_count=sum(b.accel_count for b in blocks),
+    )

@@ -23,7 +23,7 @@ from scipy.stats import qmc
 
 from factors.dipole import summed_field_world
 from factors.models import field_norm
-from magfg.blocks import Block, concatenate_blocks
+from magfg.blocks import merge_blocks
 from magfg.graph_factors import block_factors
 from magfg.noise import graph_noise
 
@@ -88,7 +88,8 @@ class GlobalInitializer:
 
     def solve(self, blocks):
         """Try to fix the pose from ``blocks`` (``magfg.blocks.Block``), assumed static."""
-        mag, epm_position, epm_axis, up, _ = concatenate_blocks(blocks)
+        window = merge_blocks(blocks)
+        mag, epm_position, epm_axis, up = window.mag, window.epm_position, window.epm_axis, window.up_sensor
         k = len(mag)
         if k < MIN_CONFIGURATIONS:
             return InitResult(False, f"waiting: {k} usable EPM configuration(s), the position search needs "
@@ -100,8 +101,6 @@ class GlobalInitializer:
         if up is None:
             return InitResult(False, "unobservable: no usable accelerometer reading in the window", configurations=k)
         positions = self._refined_positions(mag, epm_position, epm_axis)
-        window = Block(t=blocks[-1].t, mag=mag, epm_position=epm_position, epm_axis=epm_axis, up_sensor=up,
-                       accel_count=sum(b.accel_count for b in blocks))
         graph = gtsam.NonlinearFactorGraph()
         for factor in block_factors(POSE_KEY, window, self.epm_moment, self.noise, self.rig.up_world):
             graph.add(factor)
