@@ -12,7 +12,7 @@ worse than sensor noise allows, e.g. after a large unmodelled motion), the smoot
 restarts the search with the most recent blocks.
 """
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import gtsam
 import numpy as np
@@ -56,7 +56,7 @@ class FixedLagLocalizer:
             raise ValueError(f"block must be at least 1 sample, got {self.block}")
         settings = settings or SmootherSettings()
         if lag is not None:
-            settings = SmootherSettings(**{**settings.__dict__, "lag": float(lag)})
+            settings = replace(settings, lag=float(lag))
         if settings.lag <= 0:
             raise ValueError(f"lag must be positive seconds, got {settings.lag}")
         self.settings = settings
