@@ -14,9 +14,9 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from factors import field_in_sensor, field_norm
-from magfg.ekf import BatchedEKF, PaperEKF
-from magfg.rig import load_rig
-from magfg.simulate import SimulationSpec, simulate
+from magfg.estimators.ekf import BatchedEKF, PaperEKF
+from magfg.core.rig import load_rig
+from magfg.sim.simulator import SimulationSpec, simulate
 
 
 def field_throughput(batch, repeats=20):

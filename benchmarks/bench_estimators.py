@@ -24,13 +24,13 @@ from scipy.spatial.transform import Rotation  # noqa: E402
 from tqdm import tqdm  # noqa: E402
 
 from factors import field_in_sensor, gravity_direction  # noqa: E402
-from magfg.batch import batch_refine  # noqa: E402
-from magfg.ekf import PaperEKF  # noqa: E402
-from magfg.evaluation import evaluate  # noqa: E402
-from magfg.noise import graph_noise  # noqa: E402
-from magfg.rig import load_rig  # noqa: E402
-from magfg.simulate import SimulationSpec, simulate  # noqa: E402
-from magfg.smoother import FixedLagLocalizer  # noqa: E402
+from magfg.estimators.batch import batch_refine  # noqa: E402
+from magfg.estimators.ekf import PaperEKF  # noqa: E402
+from magfg.core.evaluation import evaluate  # noqa: E402
+from magfg.estimators.noise import graph_noise  # noqa: E402
+from magfg.core.rig import load_rig  # noqa: E402
+from magfg.sim.simulator import SimulationSpec, simulate  # noqa: E402
+from magfg.estimators.smoother import FixedLagLocalizer  # noqa: E402
 
 METHODS = ("ekf", "smoother", "batch")
 

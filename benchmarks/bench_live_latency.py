@@ -17,10 +17,10 @@ from magfg.live.epm_sources import recording_source
 from magfg.live.pipeline import run_pipeline
 from magfg.live.reader import ReplayedSensors
 from magfg.live.view import LiveView
-from magfg.localization import ONLINE_METHODS, make_online_estimator
-from magfg.recording import read_recording
-from magfg.rig import load_rig
-from magfg.simulate import SimulationSpec, simulate
+from magfg.estimators.online import ONLINE_METHODS, make_online_estimator
+from magfg.io.recording import read_recording
+from magfg.core.rig import load_rig
+from magfg.sim.simulator import SimulationSpec, simulate
 
 
 def latency_ms(recording, method, rig, quiet):

@@ -5,7 +5,7 @@ import importlib
 import sys
 
 from magfg import __version__
-from magfg.recording import RecordingError
+from magfg.io.recording import RecordingError
 
 COMMANDS = {
     "demo": "Simulate a recording, localize it, print the errors (the built-in example).",

@@ -1,7 +1,7 @@
 import numpy as np
 import pytest
 
-from magfg.rig import load_rig
+from magfg.core.rig import load_rig
 
 
 @pytest.fixture(scope="session")

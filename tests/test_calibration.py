@@ -5,7 +5,7 @@ import argparse
 import numpy as np
 import pytest
 
-from magfg.calibration import (
+from magfg.calibration.sensors import (
     AccelCalibration,
     Calibration,
     CalibrationError,

@@ -7,9 +7,9 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from magfg.cli import main
-from magfg.estimate import CSV_HEADER, read_estimates_csv
-from magfg.recording import read_recording
-from magfg.rig import rig_file
+from magfg.io.estimates import CSV_HEADER, read_estimates_csv
+from magfg.io.recording import read_recording
+from magfg.core.rig import rig_file
 
 
 def test_simulate_info_localize_round_trip(tmp_path, capsys):

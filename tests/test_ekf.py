@@ -6,9 +6,9 @@ import pytest
 
 from factors import field_in_sensor, field_norm, gravity_direction, se3_retract
 from factors.lie import so3_exp
-from magfg.ekf import BatchedEKF, PaperEKF, paper_covariances
-from magfg.evaluation import evaluate
-from magfg.simulate import SimulationSpec, simulate
+from magfg.estimators.ekf import BatchedEKF, PaperEKF, paper_covariances
+from magfg.core.evaluation import evaluate
+from magfg.sim.simulator import SimulationSpec, simulate
 
 
 def run(rig, recording, **kwargs):

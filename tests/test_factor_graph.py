@@ -8,14 +8,14 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from factors.lie import so3_exp
-from magfg.batch import batch_refine
-from magfg.blocks import blocks_of
-from magfg.evaluation import evaluate
-from magfg.initializer import GlobalInitializer
-from magfg.metrics import angle_error_deg, position_error
-from magfg.simulate import SimulationSpec, simulate
-from magfg.smoother import FixedLagLocalizer
-from magfg.solve import levenberg_marquardt
+from magfg.estimators.batch import batch_refine
+from magfg.estimators.blocks import blocks_of
+from magfg.core.evaluation import evaluate
+from magfg.estimators.initializer import GlobalInitializer
+from magfg.core.metrics import angle_error_deg, position_error
+from magfg.sim.simulator import SimulationSpec, simulate
+from magfg.estimators.smoother import FixedLagLocalizer
+from magfg.estimators.solve import levenberg_marquardt
 
 
 def truth(recording, i=0):
@@ -98,7 +98,7 @@ def test_smoother_estimate_covers_the_truth(rig):
 
 def test_smoother_recovers_after_a_large_spike(rig):
     """A 10 cm, 2 s excursion breaks the static model; the track is regained afterwards."""
-    from magfg.sensor_motion import MotionSpec
+    from magfg.sim.sensor_motion import MotionSpec
 
     recording = simulate(SimulationSpec(seconds=14, seed=2, motion=MotionSpec("spike", spike_size=0.10,
                                                                                spike_duration=2.0, spike_start=4.0)))
@@ -121,8 +121,8 @@ def test_batch_recovers_the_pose(rig, static):
 
 def test_python_driven_lm_converges_from_a_random_start(rig):
     """From a start 3 cm and 20° off, the batch's LM reaches the same optimum as from the truth."""
-    from magfg.graph_factors import block_factors
-    from magfg.noise import graph_noise
+    from magfg.estimators.graph_factors import block_factors
+    from magfg.estimators.noise import graph_noise
 
     recording = simulate(SimulationSpec(seconds=2, seed=9))
     blocks = blocks_of(recording, 20)

@@ -15,9 +15,9 @@ from factors.gtsam_factors import (
     noise_model,
     stacked_block_factor,
 )
-from magfg.blocks import Block
-from magfg.graph_factors import block_factors
-from magfg.noise import graph_noise
+from magfg.estimators.blocks import Block
+from magfg.estimators.graph_factors import block_factors
+from magfg.estimators.noise import graph_noise
 
 KEY = gtsam.symbol("x", 0)
 

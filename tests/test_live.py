@@ -13,8 +13,8 @@ import pytest
 
 from magfg.commands import live
 from magfg.commands.localize import localize
-from magfg.estimate import read_estimates_csv
-from magfg.evaluation import evaluate
+from magfg.io.estimates import read_estimates_csv
+from magfg.core.evaluation import evaluate
 from magfg.live.emulated import draw_emulated_rig
 from magfg.live.epm_sources import FileLineSource, UdpLineSource, parse_source_spec, recording_source, simulated_source
 from magfg.live.pairing import OUT_OF_ORDER, Pairer, PairingSettings
@@ -25,11 +25,11 @@ from magfg.live.readings import EPM, IMU, MAGNETOMETER, EpmPose, ImuReading, Mag
 from magfg.live.report import STUCK_READ
 from magfg.live.session import session_recording
 from magfg.live.view import LiveView
-from magfg.localization import make_online_estimator, run_online
-from magfg.recording import read_recording
-from magfg.sample import SampleAccount
-from magfg.simulate import SimulationSpec, simulate
-from magfg.smoother import FixedLagLocalizer
+from magfg.estimators.online import make_online_estimator, run_online
+from magfg.io.recording import read_recording
+from magfg.core.sample import SampleAccount
+from magfg.sim.simulator import SimulationSpec, simulate
+from magfg.estimators.smoother import FixedLagLocalizer
 
 GOOD = '{"t": 12.5, "position": [[0.25, 0.01, 0.0], [-0.25, 0.0, 0.02]], "axis": [[0, 0, 1], [0.6, 0.8, 0]]}'
 

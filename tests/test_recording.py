@@ -4,8 +4,8 @@ import h5py
 import numpy as np
 import pytest
 
-from magfg.recording import RecordingError, read_recording, write_recording
-from magfg.simulate import SimulationSpec, simulate
+from magfg.io.recording import RecordingError, read_recording, write_recording
+from magfg.sim.simulator import SimulationSpec, simulate
 
 
 @pytest.fixture(scope="module")

@@ -7,9 +7,9 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from factors import field_in_sensor, gravity_direction
-from magfg.epm_paths import plane_frames, random_epm_paths
-from magfg.sensor_motion import MotionSpec
-from magfg.simulate import SimulationSpec, simulate
+from magfg.sim.epm_paths import plane_frames, random_epm_paths
+from magfg.sim.sensor_motion import MotionSpec
+from magfg.sim.simulator import SimulationSpec, simulate
 
 
 def truth_rotations(recording):

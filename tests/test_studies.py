@@ -8,9 +8,9 @@ import json
 import numpy as np
 import pytest
 
-from magfg.ekf import PaperEKF
-from magfg.sensor_model import read_sensors
-from magfg.sensor_motion import MotionSpec, random_pose
+from magfg.estimators.ekf import PaperEKF
+from magfg.sim.sensor_model import read_sensors
+from magfg.sim.sensor_motion import MotionSpec, random_pose
 from magfg.commands import study as study_command
 from magfg.studies import conditioning, motion, observability, observer, observer10k
 from magfg.studies.batched_sim import make_scenario
@@ -203,7 +203,7 @@ def test_small_motion_study_compares_with_its_static_baseline(rig, tmp_path):
         motion.run(dataclasses.replace(params, motion_start=60.0), tmp_path, SEQUENTIAL)
 
 
-@pytest.mark.skipif(smoother_class() is None, reason="magfg.smoother not importable")
+@pytest.mark.skipif(smoother_class() is None, reason="magfg.estimators.smoother not importable")
 def test_smoother_run_scores_one_step_per_block(rig):
     scenario = make_scenario(rig, 2, rig.block, 6, 2, seed=4)
     traces = run_smoother(rig, scenario, 1)

@@ -5,7 +5,7 @@ from pathlib import Path
 
 import numpy as np
 
-from magfg.calibration import Calibration, fit_accel, fit_mag, save_calibration
+from magfg.calibration.sensors import Calibration, fit_accel, fit_mag, save_calibration
 
 MAG_COLUMNS = ("bx_applied_T", "by_applied_T", "bz_applied_T", "bx_reading_T", "by_reading_T", "bz_reading_T")
 ACCEL_COLUMNS = ("ax_mps2", "ay_mps2", "az_mps2")

@@ -5,10 +5,10 @@ from pathlib import Path
 
 from magfg.commands.info import describe
 from magfg.commands.localize import localize
-from magfg.estimate import write_estimates_csv
-from magfg.evaluation import evaluate
-from magfg.recording import read_recording, write_recording
-from magfg.simulate import SimulationSpec, simulate
+from magfg.io.estimates import write_estimates_csv
+from magfg.core.evaluation import evaluate
+from magfg.io.recording import read_recording, write_recording
+from magfg.sim.simulator import SimulationSpec, simulate
 
 
 def configure(parser):

@@ -2,7 +2,7 @@
 
 import numpy as np
 
-from magfg.recording import read_recording
+from magfg.io.recording import read_recording
 
 
 def configure(parser):

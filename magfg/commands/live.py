@@ -12,10 +12,10 @@ from pathlib import Path
 
 import numpy as np
 
-from magfg.calibration import CalibrationError, load_calibration
+from magfg.calibration.sensors import CalibrationError, load_calibration
 from magfg.drivers import open_bus
-from magfg.estimate import write_estimates_csv
-from magfg.evaluation import evaluate
+from magfg.io.estimates import write_estimates_csv
+from magfg.core.evaluation import evaluate
 from magfg.live.emulated import draw_emulated_rig
 from magfg.live.epm_sources import FileLineSource, UdpLineSource, parse_source_spec, recording_source, simulated_source
 from magfg.live.pairing import PairingSettings
@@ -24,9 +24,9 @@ from magfg.live.reader import EmulatedSensors, HardwareSensors
 from magfg.live.report import account_lines, estimate_lines, fault_lines, faults_match, stuck_reads_match
 from magfg.live.session import session_recording
 from magfg.live.view import LiveView
-from magfg.localization import ONLINE_METHODS, make_online_estimator
-from magfg.recording import RecordingError, read_recording, write_recording
-from magfg.rig import load_rig
+from magfg.estimators.online import ONLINE_METHODS, make_online_estimator
+from magfg.io.recording import RecordingError, read_recording, write_recording
+from magfg.core.rig import load_rig
 
 DEFAULT_EMULATED_SECONDS = 20.0
 

@@ -2,13 +2,13 @@
 
 import time
 
-from magfg.batch import batch_refine
-from magfg.estimate import write_estimates_csv
-from magfg.evaluation import evaluate
-from magfg.localization import ONLINE_METHODS, make_online_estimator, run_online
-from magfg.recording import read_recording
-from magfg.rig import load_rig
-from magfg.smoother import SmootherSettings
+from magfg.estimators.batch import batch_refine
+from magfg.io.estimates import write_estimates_csv
+from magfg.core.evaluation import evaluate
+from magfg.estimators.online import ONLINE_METHODS, make_online_estimator, run_online
+from magfg.io.recording import read_recording
+from magfg.core.rig import load_rig
+from magfg.estimators.smoother import SmootherSettings
 
 METHODS = ONLINE_METHODS + ("batch",)
 

@@ -2,10 +2,10 @@
 
 import numpy as np
 
-from magfg.recording import write_recording
-from magfg.rig import load_rig
-from magfg.sensor_motion import MOTIONS, MotionSpec
-from magfg.simulate import SimulationSpec, simulate
+from magfg.io.recording import write_recording
+from magfg.core.rig import load_rig
+from magfg.sim.sensor_motion import MOTIONS, MotionSpec
+from magfg.sim.simulator import SimulationSpec, simulate
 
 
 def configure(parser):

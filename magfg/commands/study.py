@@ -9,7 +9,7 @@ import dataclasses
 import time
 from pathlib import Path
 
-from magfg.rig import load_rig
+from magfg.core.rig import load_rig
 from magfg.studies import conditioning, motion, observability, observer, observer10k
 from magfg.studies.parallel import BACKENDS, Execution
 from magfg.studies.report import comparison_table

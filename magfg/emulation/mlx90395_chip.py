@@ -52,7 +52,7 @@ from magfg.drivers.mlx90395 import (
     lsb_tesla,
 )
 from magfg.emulation.bus import DataReadyGate, FaultInjector
-from magfg.rig import load_rig
+from magfg.core.rig import load_rig
 
 MEMORY_BYTES = 0x80
 AXIS_BITS = (0x02, 0x04, 0x08)  # X, Y, Z in the command's axis nibble

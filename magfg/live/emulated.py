@@ -39,8 +39,8 @@ class EmulatedRig:
 
 def draw_emulated_rig(rig, n_epms, seconds, seed, fault_rate):
     """A random static pose (``random_pose``) and random EPM paths (``random_epm_paths``) from ``seed``."""
-    from magfg.epm_paths import random_epm_paths
-    from magfg.sensor_motion import random_pose
+    from magfg.sim.epm_paths import random_epm_paths
+    from magfg.sim.sensor_motion import random_pose
 
     rng = np.random.default_rng(seed)
     rotation, position = random_pose(rig, rng)

@@ -8,7 +8,7 @@ the reading is unpaired. Its IMU reading is the nearest unused one within
 a later EPM pose and a later IMU reading have arrived (nothing nearer can come), or
 ``max_wait`` after its time with what has arrived. Readings no anchor can use any more
 are dropped and counted; each stream must arrive in time order (others are dropped as
-out of order). Times are run-time seconds; all vectors as in ``magfg.sample.Sample``.
+out of order). Times are run-time seconds; all vectors as in ``magfg.core.sample.Sample``.
 """
 
 from collections import deque
@@ -18,7 +18,7 @@ import numpy as np
 
 from magfg.live.account import StreamAccount
 from magfg.live.readings import EPM, IMU, MAGNETOMETER
-from magfg.sample import Sample
+from magfg.core.sample import Sample
 
 OUT_OF_ORDER = "out of order (not later than the previous one)"
 

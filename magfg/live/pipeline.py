@@ -2,7 +2,7 @@
 
 ``run_pipeline`` starts the reader process (``reader``), takes EPM poses from a source
 (``epm_sources``), pairs readings by time (``pairing``), pushes each sample to the
-estimator (``magfg.sample.OnlineEstimator``) as soon as it is decided, and returns the
+estimator (``magfg.core.sample.OnlineEstimator``) as soon as it is decided, and returns the
 estimates with the time each became available, the paired samples, and the account of
 every reading by stream. Run time is seconds since the reader was ready (t0, monotonic).
 Ctrl-C stops the run cleanly: the readings in flight are still settled and counted.
@@ -20,7 +20,7 @@ from magfg.live.pairing import Pairer
 from magfg.live.reader import ReaderProcess, ReaderReport
 from magfg.live.readings import EPM, IMU, MAGNETOMETER, Delivery
 from magfg.live.view import LiveView, ViewState
-from magfg.sample import SampleAccount
+from magfg.core.sample import SampleAccount
 
 POLL_S = 0.002  # s, longest wait for a reading before the EPM source and pairer are polled again
 WARNING_INTERVAL_S = 1.0
@@ -35,8 +35,8 @@ class LiveResult:
     """Everything a live run produced and the account of its readings."""
 
     t0: float  # monotonic s of run time 0
-    samples: list  # magfg.sample.Sample, run-time s, in time order
-    estimates: list  # magfg.estimate.Estimate
+    samples: list  # magfg.core.sample.Sample, run-time s, in time order
+    estimates: list  # magfg.core.estimate.Estimate
     available: np.ndarray  # (K,) run-time s at which each estimate was returned
     stages: dict  # stream -> {stage name: StreamAccount}
     estimator_account: SampleAccount  # the estimator's own account, at its last complete block

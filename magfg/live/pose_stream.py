@@ -13,7 +13,7 @@ import math
 import numpy as np
 
 from magfg.live.readings import EpmPose
-from magfg.recording import MAX_EPM_DISTANCE, UNIT_TOLERANCE
+from magfg.io.recording import MAX_EPM_DISTANCE, UNIT_TOLERANCE
 
 MAX_LINE_BYTES = 65536
 

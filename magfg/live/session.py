@@ -3,7 +3,7 @@
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from magfg.recording import Recording
+from magfg.io.recording import Recording
 
 
 def session_recording(samples, epm_moment, gravity, truth=None, attrs=None):

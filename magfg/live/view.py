@@ -24,7 +24,7 @@ class ViewState:
 
     t: float
     status: str  # the estimator's, e.g. "searching", "tracking"; "" if it has none
-    estimate: object  # latest magfg.estimate.Estimate or None
+    estimate: object  # latest magfg.core.estimate.Estimate or None
     samples: int  # samples given to the estimator so far
     dropped: int  # readings dropped so far, all reasons
     overflowed: int  # of which: queue overflows

@@ -1,6 +1,6 @@
 """Many simulated sensors on one shared EPM path, read block by block.
 
-``read_shared_path`` is ``magfg.sensor_model.read_sensors`` for P poses that share the
+``read_shared_path`` is ``magfg.sim.sensor_model.read_sensors`` for P poses that share the
 same n EPM configurations, without flattening P × n copies of the EPM states and without
 the field gradient the sensor model does not need. It draws its noise in exactly the
 order ``read_sensors`` would on the flattened (pose-major) batch, so the two agree
@@ -15,10 +15,10 @@ from dataclasses import dataclass
 import numpy as np
 
 from factors.dipole import MU0_OVER_4PI
-from magfg.epm_paths import random_epm_paths
-from magfg.sample import Sample
-from magfg.sensor_model import draw_errors, quantize_and_saturate
-from magfg.sensor_motion import MotionSpec, random_pose, sensor_trajectory
+from magfg.sim.epm_paths import random_epm_paths
+from magfg.core.sample import Sample
+from magfg.sim.sensor_model import draw_errors, quantize_and_saturate
+from magfg.sim.sensor_motion import MotionSpec, random_pose, sensor_trajectory
 
 
 def _field_components(position, epm_position, moment_vector):
@@ -99,7 +99,7 @@ class Scenario:
     epm_position: np.ndarray
     epm_axis: np.ndarray
     epm_moment: np.ndarray
-    errors: object  # magfg.sensor_model.RigErrors
+    errors: object  # magfg.sim.sensor_model.RigErrors
     block: int
     rate: float  # Hz
     noise_seed: int

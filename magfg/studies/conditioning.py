@@ -19,7 +19,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from magfg.rig import load_rig
+from magfg.core.rig import load_rig
 from magfg.studies.configurations import MODELS, configurations
 from magfg.studies.observability import codistribution_blocks, stack
 from magfg.studies.parallel import Execution, run_chunks

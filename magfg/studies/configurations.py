@@ -10,7 +10,7 @@ Positions (..., n, m, 3) in m and unit axes (..., n, m, 3), world frame.
 
 import numpy as np
 
-from magfg.epm_paths import plane_frames, random_epm_paths
+from magfg.sim.epm_paths import plane_frames, random_epm_paths
 
 MODELS = ("path", "independent")
 

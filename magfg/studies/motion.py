@@ -1,7 +1,7 @@
 """Motion tolerance (paper Sec. V, Fig. speed_results): slow drift and short spikes of the sensor.
 
 Every case runs the same random start poses, EPM path and sensor noise as the static
-baseline; only the sensor's motion differs (``magfg.sensor_motion.MotionSpec``), and it
+baseline; only the sensor's motion differs (``magfg.sim.sensor_motion.MotionSpec``), and it
 begins at ``motion_start`` s, once the filter has had time to converge:
 - linear drift at constant speed along a random direction (world frame), no rotation;
 - angular drift at constant rate about a random axis (sensor frame), no translation;
@@ -22,9 +22,9 @@ from dataclasses import asdict, dataclass
 
 import numpy as np
 
-from magfg.metrics import CONVERGED_STEPS
-from magfg.rig import load_rig
-from magfg.sensor_motion import MotionSpec
+from magfg.core.metrics import CONVERGED_STEPS
+from magfg.core.rig import load_rig
+from magfg.sim.sensor_motion import MotionSpec
 from magfg.studies.batched_sim import make_scenario
 from magfg.studies.parallel import Execution, run_chunks
 from magfg.studies.report import PAPER_STYLE, StudyOutput, figure, percent, yes_no
@@ -139,7 +139,7 @@ def run(params, out_dir, execution=None):
     results = {"ekf": _effects(run_chunks(_ekf_case, [dict(base, motion=m) for _, _, m in listed], execution,
                                           desc="motion EKF"), listed, start_block)}
     if smoother_class() is None:
-        smoother_state = "not available (import magfg.smoother failed)"
+        smoother_state = "not available (import magfg.estimators.smoother failed)"
     elif params.smoother_poses <= 0:
         smoother_state = "disabled (--smoother-poses 0)"
     else:

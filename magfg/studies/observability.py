@@ -23,8 +23,8 @@ import numpy as np
 from scipy.stats import spearmanr
 
 from factors import field_in_sensor, field_norm, gravity_direction, summed_field_world
-from magfg.rig import load_rig
-from magfg.sensor_motion import random_pose
+from magfg.core.rig import load_rig
+from magfg.sim.sensor_motion import random_pose
 from magfg.studies.configurations import configurations, independent_configurations
 from magfg.studies.report import StudyOutput, figure, yes_no
 

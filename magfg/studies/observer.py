@@ -6,7 +6,7 @@ EPM path per (m, n). Speed is n·k, the EPM configurations used until the paper'
 criterion holds (every axis within 5 mm and e_R < 0.1 for 150 consecutive steps). Each
 (m, n) runs ceil(budget / n) + 150 blocks, so every n gets the same configuration budget
 before the final 150-step window; a pose that has not converged by then counts as not
-converged. The fixed-lag smoother (``magfg.smoother``), when it imports, runs on the
+converged. The fixed-lag smoother (``magfg.estimators.smoother``), when it imports, runs on the
 first few of the same poses with the same readings.
 """
 
@@ -16,8 +16,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from magfg.metrics import CONVERGED_STEPS
-from magfg.rig import load_rig
+from magfg.core.metrics import CONVERGED_STEPS
+from magfg.core.rig import load_rig
 from magfg.studies.batched_sim import make_scenario
 from magfg.studies.parallel import Execution, run_chunks
 from magfg.studies.report import PAPER_STYLE, StudyOutput, figure, percent, yes_no
@@ -99,7 +99,7 @@ def run(params, out_dir, execution=None):
     outcomes = run_chunks(_ekf_cell, tasks, execution, desc="observer EKF")
     ekf = {cell: summarize(o, cell[1]) for cell, o in zip(cells, outcomes)}
     smoother = None
-    smoother_state = "not available (import magfg.smoother failed)" if smoother_class() is None else (
+    smoother_state = "not available (import magfg.estimators.smoother failed)" if smoother_class() is None else (
         "disabled (--smoother-poses 0)" if params.smoother_poses <= 0 else "ran")
     if smoother_state == "ran":
         smoother_tasks = [dict(task, smoother_poses=min(params.smoother_poses, params.poses),
@@ -193,7 +193,7 @@ def _write_report(output, summary, ekf, smoother, params):
         ("Method", f"""
 {params.poses} random static poses, the same for every (m, n); one random EPM path per (m, n) (rig.toml
 motion limits, 50 Hz); sensor noise and quantization, rig errors `{params.errors}`; the paper's EKF
-(magfg.ekf.BatchedEKF, Table I covariances) from T0 = I. Blocks per n: {summary['blocks_per_n']}.
+(magfg.estimators.ekf.BatchedEKF, Table I covariances) from T0 = I. Blocks per n: {summary['blocks_per_n']}.
 Mean and median n·k are over converged poses only; the converged fraction says how many that is."""),
         ("EKF: mean n·k (EPM configurations)", _markdown_table(ekf, params, "mean_configurations", lambda v: f"{v:.0f}")),
         ("EKF: converged fraction", _markdown_table(ekf, params, "converged_fraction", percent)),

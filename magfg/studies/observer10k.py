@@ -19,8 +19,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from magfg.metrics import CONVERGED_STEPS, CONVERGED_TRACE_ERROR, angle_error_deg
-from magfg.rig import load_rig
+from magfg.core.metrics import CONVERGED_STEPS, CONVERGED_TRACE_ERROR, angle_error_deg
+from magfg.core.rig import load_rig
 from magfg.studies.batched_sim import make_scenario
 from magfg.studies.configurations import independent_configurations
 from magfg.studies.parallel import Execution, run_chunks

@@ -1,10 +1,10 @@
 """Estimators over a ``Scenario``: the batched paper EKF, and the fixed-lag smoother if present.
 
-``run_ekf`` advances one ``magfg.ekf.BatchedEKF`` for all P sensors of a scenario, block
+``run_ekf`` advances one ``magfg.estimators.ekf.BatchedEKF`` for all P sensors of a scenario, block
 by block (no loop over poses). Filters the EKF marks diverged are frozen by the EKF
 itself; the run drops them from the batch (they would only be recomputed unchanged) and
 keeps scoring their frozen estimates, so the result is the same with or without it.
-``run_smoother`` pushes one sensor's samples through ``magfg.smoother.FixedLagLocalizer``.
+``run_smoother`` pushes one sensor's samples through ``magfg.estimators.smoother.FixedLagLocalizer``.
 Both return ``Traces``: per-step errors against the truth at the step's last sample.
 """
 
@@ -14,8 +14,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from magfg.ekf import BatchedEKF
-from magfg.metrics import (
+from magfg.estimators.ekf import BatchedEKF
+from magfg.core.metrics import (
     CONVERGED_AXIS_ERROR,
     CONVERGED_STEPS,
     CONVERGED_TRACE_ERROR,
@@ -138,9 +138,9 @@ def run_ekf(rig, scenario, drop_diverged=True, keep_estimates=False):
 
 
 def smoother_class():
-    """``magfg.smoother.FixedLagLocalizer`` if that module imports, else None."""
+    """``magfg.estimators.smoother.FixedLagLocalizer`` if that module imports, else None."""
     try:
-        return importlib.import_module("magfg.smoother").FixedLagLocalizer
+        return importlib.import_module("magfg.estimators.smoother").FixedLagLocalizer
     except ImportError:
         return None
 

@@ -4,7 +4,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from magfg.sample import SampleAccount
+from magfg.core.sample import SampleAccount
 
 
 @dataclass

@@ -17,8 +17,8 @@ import numpy as np
 
 from factors.dipole import summed_field_world
 from factors.lie import hat, se3_retract
-from magfg.estimate import Estimate
-from magfg.sample import SampleAccount
+from magfg.core.estimate import Estimate
+from magfg.core.sample import SampleAccount
 
 DIVERGENCE_RADIUS = 2.0  # m from the workspace centre: an estimate beyond this has diverged
 MIN_EPM_DISTANCE = 0.01  # m: an estimate this close to an EPM centre has diverged

@@ -1,4 +1,4 @@
-"""The estimate every magfg estimator emits, and the estimate CSV contract.
+"""The estimate CSV contract.
 
 CSV header ``t,x,y,z,qw,qx,qy,qz`` then optional covariance columns; one row per
 estimate; ``t`` is the time (s) of the last sample used; position (m) and quaternion
@@ -6,32 +6,12 @@ estimate; ``t`` is the time (s) of the last sample used; position (m) and quater
 """
 
 import csv
-from dataclasses import dataclass
 
 import numpy as np
-from scipy.spatial.transform import Rotation
 
 CSV_HEADER = ["t", "x", "y", "z", "qw", "qx", "qy", "qz"]
 TANGENT_NAMES = ["wx", "wy", "wz", "vx", "vy", "vz"]
 COVARIANCE_HEADER = [f"cov_{a}_{b}" for i, a in enumerate(TANGENT_NAMES) for b in TANGENT_NAMES[i:]]
-
-
-@dataclass
-class Estimate:
-    """One pose estimate: world-from-sensor rotation and position at time t.
-
-    ``covariance`` (6, 6), if known, is in the right-perturbation tangent ξ = [ω, v]
-    (rad², m²), the convention of GTSAM's Pose3 marginals.
-    """
-
-    t: float  # s, time of the last sample used
-    rotation: np.ndarray  # (3, 3) world from sensor
-    position: np.ndarray  # (3,) m, world frame
-    covariance: np.ndarray | None = None
-
-    @property
-    def quaternion_wxyz(self):
-        return Rotation.from_matrix(self.rotation).as_quat(scalar_first=True)
 
 
 def write_estimates_csv(path, estimates):

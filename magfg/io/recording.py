@@ -9,7 +9,7 @@ from dataclasses import dataclass, field
 import h5py
 import numpy as np
 
-from magfg.sample import Sample
+from magfg.core.sample import Sample
 
 FORMAT = "magfg-recording"
 VERSION = 1

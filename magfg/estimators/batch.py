@@ -12,14 +12,14 @@ from dataclasses import dataclass
 import gtsam
 import numpy as np
 
-from magfg.blocks import blocks_of
-from magfg.estimate import Estimate
-from magfg.graph_factors import block_factors
-from magfg.initializer import GlobalInitializer
-from magfg.noise import graph_noise
-from magfg.sample import SampleAccount
-from magfg.smoother import motion_noise
-from magfg.solve import levenberg_marquardt
+from magfg.estimators.blocks import blocks_of
+from magfg.core.estimate import Estimate
+from magfg.estimators.graph_factors import block_factors
+from magfg.estimators.initializer import GlobalInitializer
+from magfg.estimators.noise import graph_noise
+from magfg.core.sample import SampleAccount
+from magfg.estimators.smoother import motion_noise
+from magfg.estimators.solve import levenberg_marquardt
 
 @dataclass
 class BatchResult:

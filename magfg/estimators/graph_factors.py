@@ -12,7 +12,7 @@ from factors.gtsam_factors import (
 
 
 def block_factors(key, block, epm_moment, noise, up_world, stacked=True, with_norm=False, robust=None):
-    """Factors of ``block`` (a ``magfg.blocks.Block``) on ``key``.
+    """Factors of ``block`` (a ``magfg.estimators.blocks.Block``) on ``key``.
 
     stacked: one vectorized factor for all configurations (else one per configuration);
     with_norm: add the field-norm rows (the paper's h includes them; they repeat

@@ -1,7 +1,7 @@
 """Real-time localization: a GTSAM fixed-lag smoother over a chain of block poses.
 
 One Pose3 key per block of n samples (n = 1 allowed), the block's factors on it
-(``magfg.graph_factors``), and a between factor to the previous key for a random-walk
+(``magfg.estimators.graph_factors``), and a between factor to the previous key for a random-walk
 motion model whose noise is given per second (default: the paper's Qn). Samples are
 pushed one at a time; when a block completes, the smoother is updated and the estimate
 of the newest key with its marginal covariance is returned — the real-time answer.
@@ -17,12 +17,12 @@ from dataclasses import dataclass, replace
 import gtsam
 import numpy as np
 
-from magfg.blocks import make_block
-from magfg.estimate import Estimate
-from magfg.graph_factors import block_factors
-from magfg.initializer import GlobalInitializer
-from magfg.noise import graph_noise
-from magfg.sample import SampleAccount
+from magfg.estimators.blocks import make_block
+from magfg.core.estimate import Estimate
+from magfg.estimators.graph_factors import block_factors
+from magfg.estimators.initializer import GlobalInitializer
+from magfg.estimators.noise import graph_noise
+from magfg.core.sample import SampleAccount
 
 
 @dataclass(frozen=True)
@@ -46,7 +46,7 @@ def motion_noise(noise, dt, scale=1.0):
 
 
 class FixedLagLocalizer:
-    """Online estimator (``magfg.sample.OnlineEstimator``) on a fixed-lag smoother."""
+    """Online estimator (``magfg.core.sample.OnlineEstimator``) on a fixed-lag smoother."""
 
     def __init__(self, rig, epm_moment, block=None, lag=None, settings=None, initializer=None):
         self.rig = rig

@@ -23,9 +23,9 @@ from scipy.stats import qmc
 
 from factors.dipole import summed_field_world
 from factors.models import field_norm
-from magfg.blocks import merge_blocks
-from magfg.graph_factors import block_factors
-from magfg.noise import graph_noise
+from magfg.estimators.blocks import merge_blocks
+from magfg.estimators.graph_factors import block_factors
+from magfg.estimators.noise import graph_noise
 
 POSE_KEY = 0
 CANDIDATE_MARGIN = 0.02  # m searched beyond each workspace face
@@ -87,7 +87,7 @@ class GlobalInitializer:
         self.candidates = qmc.scale(sampler.random(self.settings.candidates), [-half] * 3, [half] * 3)
 
     def solve(self, blocks):
-        """Try to fix the pose from ``blocks`` (``magfg.blocks.Block``), assumed static."""
+        """Try to fix the pose from ``blocks`` (``magfg.estimators.blocks.Block``), assumed static."""
         window = merge_blocks(blocks)
         mag, epm_position, epm_axis, up = window.mag, window.epm_position, window.epm_axis, window.up_sensor
         k = len(mag)

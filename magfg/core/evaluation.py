@@ -5,7 +5,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from magfg.metrics import CONVERGED_STEPS, angle_error_deg, convergence_step, position_error, trace_error, within_tolerance
+from magfg.core.metrics import CONVERGED_STEPS, angle_error_deg, convergence_step, position_error, trace_error, within_tolerance
 
 
 @dataclass

@@ -5,7 +5,7 @@ from typing import Protocol
 
 import numpy as np
 
-from magfg.estimate import Estimate
+from magfg.core.estimate import Estimate
 
 
 @dataclass

@@ -5,11 +5,11 @@ from dataclasses import asdict, dataclass, field
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from magfg.epm_paths import random_epm_paths
-from magfg.recording import Recording
-from magfg.rig import load_rig
-from magfg.sensor_model import draw_errors, read_sensors
-from magfg.sensor_motion import MotionSpec, random_pose, sensor_trajectory
+from magfg.sim.epm_paths import random_epm_paths
+from magfg.io.recording import Recording
+from magfg.core.rig import load_rig
+from magfg.sim.sensor_model import draw_errors, read_sensors
+from magfg.sim.sensor_motion import MotionSpec, random_pose, sensor_trajectory
 
 
 @dataclass(frozen=True)

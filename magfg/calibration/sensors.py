@@ -15,7 +15,7 @@ from pathlib import Path
 import numpy as np
 from scipy.optimize import least_squares
 
-from magfg.rig import load_rig
+from magfg.core.rig import load_rig
 
 
 class CalibrationError(ValueError):

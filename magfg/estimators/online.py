@@ -4,8 +4,8 @@ import sys
 
 from tqdm import tqdm
 
-from magfg.ekf import PaperEKF
-from magfg.smoother import FixedLagLocalizer
+from magfg.estimators.ekf import PaperEKF
+from magfg.estimators.smoother import FixedLagLocalizer
 
 ONLINE_METHODS = ("smoother", "ekf")
 

@@ -1,0 +1,1 @@
+"""Calibration: fitting sensor (Hall, accelerometer) models from reference measurements."""
