@@ -1,7 +1,9 @@
 """magfg localize REC.h5 --method smoother|batch|ekf --out EST.csv: estimate the pose over a recording."""
 
+import sys
 import time
 
+from magfg.core.estimate import quality_summary
 from magfg.estimators.batch import batch_refine
 from magfg.io.estimates import write_estimates_csv
 from magfg.core.evaluation import evaluate
@@ -60,12 +62,17 @@ def run(args):
     print(f"{args.method}: {len(estimates)} estimates from {args.recording} in {elapsed:.2f} s"
           + (f", written to {args.out}" if args.out else ""))
     print("  " + account.summary())
+    print("  " + quality_summary(estimates))
     for note in notes:
         print("  " + note)
-    if estimates:
-        last = estimates[-1]
-        print(f"  final pose: position {last.position.round(5)} m, quaternion (w,x,y,z) {last.quaternion_wxyz.round(4)}")
-    if recording.has_truth and estimates:
-        for line in evaluate(recording, estimates).summary_lines():
+    usable = [e for e in estimates if e.ok]
+    if usable:
+        last = usable[-1]
+        print(f"  final ok pose: position {last.position.round(5)} m, quaternion (w,x,y,z) {last.quaternion_wxyz.round(4)}")
+    if recording.has_truth and usable:
+        for line in evaluate(recording, usable).summary_lines():
             print("  " + line)
+    if not usable:
+        print("magfg localize: no estimate is ok: the data do not support a pose", file=sys.stderr)
+        return 1
     return 0
