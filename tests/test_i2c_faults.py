@@ -1,12 +1,22 @@
 """Bus faults: bounded retries, clear errors, and a driver account equal to what was injected."""
 
+import ast
 import errno
 from pathlib import Path
 
 import numpy as np
 import pytest
 
-from magfg.drivers import LSM6DS3, MLX90395, FaultCounter, I2CDevice, SensorBusError, SensorError, open_bus
+from magfg.drivers import (
+    LSM6DS3,
+    MLX90395,
+    DataReadyTimeout,
+    FaultCounter,
+    I2CDevice,
+    SensorBusError,
+    SensorError,
+    open_bus,
+)
 from magfg.emulation import EmulatedBus, FaultInjector, FaultRates, LSM6DS3Chip, MLX90395Chip, SimClock
 
 
@@ -79,8 +89,8 @@ def test_transient_fault_then_success_is_counted_and_hidden():
 def run_with_random_faults(n_reads, seed):
     clock = SimClock()
     rates = FaultRates(nack=0.03, crc=0.05, stuck=0.03, saturation=0.05)
-    imu_faults = FaultInjector(rates, seed=seed, stuck_s=0.15)
-    mag_faults = FaultInjector(rates, seed=seed + 1, stuck_s=0.15)
+    imu_faults = FaultInjector(rates, seed=seed)
+    mag_faults = FaultInjector(rates, seed=seed + 1)
     bus = EmulatedBus(
         LSM6DS3Chip(truth, clock=clock, faults=imu_faults), MLX90395Chip(truth, clock=clock, faults=mag_faults)
     )
@@ -103,6 +113,58 @@ def test_driver_accounts_equal_the_injected_tallies_exactly():
     seen = set(imu.faults.as_dict()) | set(mag.faults.as_dict())
     assert {"EREMOTEIO", "ENXIO", "crc", "stuck_drdy", "saturation"} <= seen  # every kind exercised
     assert errors["imu"] >= imu.faults["stuck_drdy"] and errors["mag"] >= mag.faults["stuck_drdy"]
+
+
+class LoadedClock(SimClock):
+    """A simulated clock on a loaded machine: now and then a sleep overshoots by up to 0.3 s."""
+
+    def __init__(self, seed):
+        super().__init__()
+        self.rng = np.random.default_rng(seed)
+
+    def sleep(self, dt):
+        super().sleep(dt + (self.rng.uniform(0, 0.3) if self.rng.random() < 0.02 else 0.0))
+
+
+@pytest.mark.parametrize("clock_kind", ["steady", "loaded"])
+def test_fault_rate_0_3_counts_match_kind_by_kind_and_each_stuck_fault_fails_one_read(clock_kind):
+    clock = SimClock() if clock_kind == "steady" else LoadedClock(seed=11)
+    rates = FaultRates(nack=0.3, crc=0.3, stuck=0.3, saturation=0.3)
+    injectors = [FaultInjector(seed=21), FaultInjector(seed=22)]
+    bus = EmulatedBus(LSM6DS3Chip(truth, clock=clock, faults=injectors[0]),
+                      MLX90395Chip(truth, clock=clock, faults=injectors[1]))
+    drivers = [LSM6DS3(bus, clock=clock, sleep=clock.sleep), MLX90395(bus, clock=clock, sleep=clock.sleep)]
+    for injector in injectors:  # faults from here on: read as the live reader does
+        injector.rates = rates
+    timeouts = [0, 0]
+    for _ in range(300):
+        for i, driver in enumerate(drivers):
+            try:
+                driver.read()
+            except DataReadyTimeout:
+                timeouts[i] += 1
+            except SensorError:
+                pass
+    for driver, injector, n_timeouts in zip(drivers, injectors, timeouts):
+        assert driver.faults.as_dict() == dict(injector.tally)
+        assert {"EREMOTEIO", "ENXIO", "stuck_drdy", "saturation"} <= set(injector.tally)
+        assert driver.faults["stuck_drdy"] == n_timeouts > 30
+    assert drivers[1].faults["crc"] > 30
+
+
+def test_the_emulators_import_nothing_from_the_drivers():
+    package = Path(__file__).resolve().parents[1] / "magfg" / "emulation"
+    modules = sorted(package.glob("*.py"))
+    assert len(modules) >= 4
+    for path in modules:
+        for node in ast.walk(ast.parse(path.read_text(), filename=str(path))):
+            if isinstance(node, ast.ImportFrom):
+                names = [node.module or ""]
+            elif isinstance(node, ast.Import):
+                names = [alias.name for alias in node.names]
+            else:
+                continue
+            assert not any(n == "magfg.drivers" or n.startswith("magfg.drivers.") for n in names), (path.name, names)
 
 
 def test_fault_summary_is_readable():

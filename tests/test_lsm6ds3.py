@@ -96,7 +96,7 @@ def test_saturated_axis_sits_at_the_rail_and_is_flagged(sign, rail):
 
 
 def test_stuck_data_ready_raises_after_the_bound():
-    faults = FaultInjector(FaultRates(stuck=1.0), seed=1, stuck_s=1e9)
+    faults = FaultInjector(FaultRates(stuck=1.0), seed=1)
     imu, chip, _, clock = setup(constant_truth(), faults=faults, drdy_timeout_s=0.1)
     t0 = clock()
     with pytest.raises(DataReadyTimeout, match="stuck data-ready"):

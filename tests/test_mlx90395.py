@@ -6,6 +6,7 @@ import pytest
 from magfg.drivers import DataReadyTimeout, FrameError, MLX90395
 from magfg.drivers.mlx90395 import conversion_time_s, crc8
 from magfg.emulation import EmulatedBus, FaultInjector, FaultRates, MLX90395Chip, SimClock
+from magfg.emulation.mlx90395_chip import frame_crc
 
 
 def constant_field(field_T):
@@ -70,6 +71,30 @@ def test_readings_within_one_lsb_of_the_applied_field(rng, gain_sel, resolution,
         assert not sample.saturated
 
 
+@pytest.mark.parametrize("crc", [crc8, frame_crc], ids=["driver", "emulator"])
+def test_crc8_is_the_catalogue_crc8_opensafety(crc):
+    # CRC-8/OPENSAFETY (poly 0x2F, init 0x00, refin/refout false, xorout 0x00): check 0x3E over "123456789".
+    # CRC-8/AUTOSAR, the same polynomial with init and xorout 0xFF, checks 0xDF; poly 0x07 (CRC-8/SMBUS) 0xF4.
+    assert crc(b"123456789") == 0x3E
+
+
+@pytest.mark.parametrize("crc", [crc8, frame_crc], ids=["driver", "emulator"])
+def test_crc8_of_a_frame_worked_by_hand(crc):
+    # Frame: status 0x01 (DRDY), X = Y = Z = T = 0, V = 0x0100; CRC over the 10 data bytes.
+    # The leading zero bytes leave the register at 0 (init 0). Byte 0x01: seven shifts move the
+    # bit to 0x80, the eighth shifts it out and XORs the polynomial: 0x2F. Byte 0x00, eight shifts
+    # (XOR 0x2F when the top bit leaves): 0x5E, 0xBC, 0x78^0x2F = 0x57, 0xAE, 0x5C^0x2F = 0x73,
+    # 0xE6, 0xCC^0x2F = 0xE3, 0xC6^0x2F = 0xE9.
+    data = bytes(8) + b"\x01\x00"
+    assert crc(data[:-1]) == 0x2F
+    assert crc(data) == 0xE9
+    frame = bytes([0x01, 0xE9]) + data
+    mag = MLX90395(EmulatedBus(MLX90395Chip(constant_field([0, 0, 0]), clock=SimClock())), clock=SimClock(),
+                   sleep=lambda s: None)
+    sample = mag._sample(0.0, frame)
+    assert crc8(frame[2:]) == frame[1] and not sample.saturated and np.all(sample.raw == 0)
+
+
 def test_crc8_detects_every_single_byte_corruption():
     frame = bytes(range(17, 27))
     crc = crc8(frame)
@@ -91,7 +116,7 @@ def test_overflow_beyond_range_is_flagged_and_pinned_to_the_rail():
 
 
 def test_stuck_data_ready_raises_after_the_bound_and_next_read_recovers():
-    faults = FaultInjector(FaultRates(stuck=1.0), seed=3, stuck_s=0.15)
+    faults = FaultInjector(FaultRates(stuck=1.0), seed=3)
     mag, chip, _, clock = setup(constant_field([1e-3, 0, 0]), faults=faults, drdy_timeout_s=0.1)
     t0 = clock()
     with pytest.raises(DataReadyTimeout, match="stuck data-ready"):

@@ -164,11 +164,21 @@ class LSM6DS3:
         self.device.write_byte(CTRL2_G, self.ctrl2_g)
 
     def read(self):
-        """The next sample (:class:`ImuSample`); raises :class:`DataReadyTimeout` if stuck."""
+        """The next sample (:class:`ImuSample`); raises :class:`DataReadyTimeout` if stuck.
+
+        Data-ready is stuck when a status poll begun after the ``drdy_timeout_s`` bound
+        still shows XLDA/GDA low. The driver then reads the output block once, discarding
+        it (this releases a BDU lock left by a torn read and re-arms data-ready), and only
+        when that recovery read went through counts the fault and raises.
+        """
         ready = STATUS_XLDA | STATUS_GDA
         deadline = self._clock() + self.drdy_timeout_s
-        while self.device.read_byte(STATUS_REG) & ready != ready:
-            if self._clock() > deadline:
+        while True:
+            late = self._clock() > deadline
+            if self.device.read_byte(STATUS_REG) & ready == ready:
+                break
+            if late:
+                self.device.read_block(OUTX_L_G, OUTPUT_BYTES)
                 self.faults.record(FAULT_STUCK_DRDY)
                 raise DataReadyTimeout(
                     CHIP, self.device.address, f"XLDA/GDA not set within {self.drdy_timeout_s} s (stuck data-ready)"

@@ -29,7 +29,8 @@ Assumptions (to be checked against the datasheet):
 - conversion time per axis 67 µs + 64 µs · 2^OSR · (2 + 2^DIG_FILT), as for the
   sibling MLX90393 (used by the emulator; the driver only bounds its wait);
 - frame CRC: CRC-8, polynomial 0x2F, initial value 0x00, MSB first, no final XOR,
-  over the 10 data bytes X..V (byte 1 of the frame holds it);
+  over the 10 data bytes X..V (byte 1 of the frame holds it): the catalogue's
+  CRC-8/OPENSAFETY (check value 0x3E over "123456789"), as in Melexis' MLX90394 driver;
 - DRDY clears when the data are read; reset needs 2 ms before the next command;
   register reset values REG0 0x0080 (GAIN_SEL 8) and REG2 0x0000.
 """
@@ -187,6 +188,7 @@ class MLX90395:
         self.faults = self.device.faults
         self._clock = clock
         self._sleep = sleep
+        self._rearm = False  # burst mode to start again after a stuck data-ready recovery
         self.init()
 
     @property
@@ -226,10 +228,20 @@ class MLX90395:
             self.command(CMD_START_BURST | AXES_XYZ)
 
     def _wait_drdy(self):
+        """Wait for DRDY; stuck when a status poll begun after the bound still shows it low.
+
+        Recovery: exit (aborts the measurement; burst mode is started again before the
+        next read). The fault is counted once the exit went through, then raised.
+        """
         deadline = self._clock() + self.drdy_timeout_s
-        while not Status(self.device.write_read([COMMAND_REGISTER], 1)[0]).drdy:
-            if self._clock() > deadline:
+        while True:
+            late = self._clock() > deadline
+            if Status(self.device.write_read([COMMAND_REGISTER], 1)[0]).drdy:
+                return
+            if late:
+                self.device.write_read([COMMAND_REGISTER, CMD_EXIT], 1)
                 self.faults.record(FAULT_STUCK_DRDY)
+                self._rearm = self.burst
                 raise DataReadyTimeout(
                     CHIP, self.device.address, f"DRDY not set within {self.drdy_timeout_s} s (stuck data-ready)"
                 )
@@ -237,6 +249,9 @@ class MLX90395:
 
     def read(self):
         """The next measurement (:class:`MagSample`)."""
+        if self._rearm:
+            self.command(CMD_START_BURST | AXES_XYZ)
+            self._rearm = False
         for _ in range(self.crc_retries + 1):
             if not self.burst:
                 self.command(CMD_SINGLE_MEASUREMENT | AXES_XYZ)

@@ -8,7 +8,9 @@ transfer: a list of segments ``("w", bytes)`` / ``("r", n)``, executed by
 
 :class:`FaultInjector` draws faults from a seeded numpy Generator and keeps the
 exact tally of the faults it delivered, by the kinds the drivers count
-(errno name, ``crc``, ``stuck_drdy``, ``saturation``).
+(errno name, ``crc``, ``stuck_drdy``, ``saturation``, ``command_error``). The emulation imports nothing
+from ``magfg.drivers``: its register maps, CRC, LSBs, timing and fault names are written
+here from the datasheets, so that the emulators check the drivers independently.
 """
 
 import errno
@@ -20,9 +22,18 @@ from dataclasses import dataclass
 import numpy as np
 from smbus2.smbus2 import I2C_M_RD
 
-from magfg.drivers.i2c import FAULT_STUCK_DRDY, errno_kind
-
 SMBUS_BLOCK_MAX = 32  # bytes, smbus2.I2C_SMBUS_BLOCK_MAX
+
+# Fault kinds of the tally: an errno's symbolic name for a NACK, else one of these.
+STUCK_DRDY = "stuck_drdy"
+CRC = "crc"
+SATURATION = "saturation"
+COMMAND_ERROR = "command_error"  # a status with the error bit delivered (e.g. a command while measuring)
+
+
+def errno_name(code):
+    """Symbolic name of an errno, e.g. ``"EREMOTEIO"``."""
+    return errno.errorcode.get(code, f"errno{code}")
 
 
 class SimClock:
@@ -53,15 +64,12 @@ class FaultInjector:
     """Seeded fault draws and the tally of faults delivered to the bus master.
 
     nack_errnos: the errnos a NACKed transfer raises, drawn uniformly.
-    stuck_s: how long a stuck data-ready stays low, s. For one driver timeout per
-    stuck fault it must exceed the driver's data-ready timeout and stay below twice it.
     """
 
-    def __init__(self, rates=FaultRates(), seed=None, *, nack_errnos=(errno.EREMOTEIO, errno.ENXIO), stuck_s=0.15):
+    def __init__(self, rates=FaultRates(), seed=None, *, nack_errnos=(errno.EREMOTEIO, errno.ENXIO)):
         self.rates = rates
         self.rng = np.random.default_rng(seed)
         self.nack_errnos = tuple(nack_errnos)
-        self.stuck_s = stuck_s
         self.tally = Counter()
 
     def draw(self, kind):
@@ -76,7 +84,7 @@ class FaultInjector:
         """Raise OSError (NACK) with the nack rate; the transfer then has no effect."""
         if self.draw("nack"):
             code = self.nack_errnos[self.rng.integers(len(self.nack_errnos))]
-            self.record(errno_kind(code))
+            self.record(errno_name(code))
             raise OSError(code, f"{os.strerror(code)} (injected NACK from {chip})")
 
 
@@ -84,31 +92,34 @@ class DataReadyGate:
     """Hides a chip's data-ready flag during injected stuck episodes.
 
     A wait for data-ready starts with :meth:`start` (first status poll after data were
-    read, or a measurement command) and ends at :meth:`end` (data read). Each wait is
-    stuck with the injector's stuck rate: data-ready then reads low for ``stuck_s``.
+    read, or a measurement command); each wait is stuck with the injector's stuck rate.
+    A stuck data-ready stays low until the bus master gives up and recovers (the chip
+    calls :meth:`end` with ``recovered=True``: the LSM6DS3's outputs read without
+    data-ready, the MLX90395's exit command). Only then is the fault tallied: a stuck
+    episode counts once the master has waited it out, never when it merely began, so
+    the tally does not depend on how long the master waited or what the clock did.
     """
 
     def __init__(self, faults):
         self.faults = faults
         self.waiting = False
-        self.stuck_until = -np.inf
+        self.stuck = False
 
     def start(self, now):
         self.waiting = True
-        if self.faults.draw("stuck"):
-            self.faults.record(FAULT_STUCK_DRDY)
-            self.stuck_until = now + self.faults.stuck_s
-        else:
-            self.stuck_until = -np.inf
+        self.stuck = self.faults.draw("stuck")
 
     def visible(self, now):
         """Whether data-ready may show now; starts a wait if none is open."""
         if not self.waiting:
             self.start(now)
-        return now >= self.stuck_until
+        return not self.stuck
 
-    def end(self):
-        self.waiting = False
+    def end(self, recovered=False):
+        """The wait is over; a stuck one ended by the master's recovery is tallied."""
+        if self.waiting and self.stuck and recovered:
+            self.faults.record(STUCK_DRDY)
+        self.waiting = self.stuck = False
 
 
 @dataclass(frozen=True)
@@ -145,7 +156,7 @@ class EmulatedBus:
                 raise OSError(errno.ENXIO, f"{os.strerror(errno.ENXIO)} (nothing at I2C address 0x{address:02X})")
             reads = chip.transfer(segments)
         except OSError as exc:
-            self.log.append(BusCall(address, method, register, None, errno_kind(exc.errno)))
+            self.log.append(BusCall(address, method, register, None, errno_name(exc.errno)))
             raise
         return reads
 

@@ -7,6 +7,9 @@ its high byte), SW_RESET and BOOT (self-clearing; BOOT has no other effect here)
 per-sensor sample clocks at the ODR written to CTRL1_XL / CTRL2_G, STATUS_REG
 XLDA / GDA (set by a new sample, cleared by reading that sensor's outputs), and
 int16 quantization at the configured full scale with saturation at the rails.
+A stuck data-ready (injected) holds XLDA / GDA low until the master reads the outputs
+without them (its recovery); the fault is tallied then, and a saturated sample read that
+way is not a delivered measurement.
 Not emulated: BLE, FIFO, interrupts, temperature, embedded functions.
 
 Physics comes from ``truth(t) -> (field_sensor_T, specific_force_sensor_mps2,
@@ -17,32 +20,36 @@ import time
 
 import numpy as np
 
-from magfg.drivers.i2c import FAULT_SATURATION
-from magfg.drivers.lsm6ds3 import (
-    ADDRESSES,
-    CHIP,
-    CTRL1_XL,
-    CTRL2_G,
-    CTRL3_BDU,
-    CTRL3_BOOT,
-    CTRL3_C,
-    CTRL3_IF_INC,
-    CTRL3_RESET_VALUE,
-    CTRL3_SW_RESET,
-    INT16_MAX,
-    INT16_MIN,
-    ODR_HZ,
-    OUTX_L_G,
-    OUTX_L_XL,
-    STATUS_GDA,
-    STATUS_REG,
-    STATUS_XLDA,
-    WHO_AM_I,
-    WHO_AM_I_VALUE,
-    accel_lsb_mps2,
-    gyro_lsb_radps,
-)
-from magfg.emulation.bus import DataReadyGate, FaultInjector
+from magfg.emulation.bus import SATURATION, DataReadyGate, FaultInjector
+
+# Register map, bits and tables of the LSM6DS3 datasheet (DocID026899), written here on their own.
+CHIP = "LSM6DS3"
+ADDRESSES = (0x6A, 0x6B)  # SA0 low, high
+WHO_AM_I, WHO_AM_I_VALUE = 0x0F, 0x69
+CTRL1_XL, CTRL2_G, CTRL3_C = 0x10, 0x11, 0x12
+STATUS_REG = 0x1E
+OUTX_L_G, OUTX_L_XL = 0x22, 0x28  # gyro X, Y, Z then accel X, Y, Z: int16 little-endian
+CTRL3_BOOT, CTRL3_BDU, CTRL3_IF_INC, CTRL3_SW_RESET = 0x80, 0x40, 0x04, 0x01
+CTRL3_RESET_VALUE = 0x04
+STATUS_XLDA, STATUS_GDA = 0x01, 0x02
+ODR_HZ = {1: 13.0, 2: 26.0, 3: 52.0, 4: 104.0, 5: 208.0, 6: 416.0, 7: 833.0, 8: 1660.0, 9: 3330.0, 10: 6660.0}
+G_MPS2 = 9.80665  # m/s² per g (standard gravity)
+MG_PER_LSB = {0b00: 0.061, 0b01: 0.488, 0b10: 0.122, 0b11: 0.244}  # FS_XL: ±2, ±16, ±4, ±8 g
+MDPS_PER_LSB = {0b00: 8.75, 0b01: 17.5, 0b10: 35.0, 0b11: 70.0}  # FS_G: 245, 500, 1000, 2000 dps
+MDPS_PER_LSB_FS125 = 4.375  # FS_125 (CTRL2_G bit 1) set
+INT16_MIN, INT16_MAX = -(2**15), 2**15 - 1
+
+
+def accel_lsb_mps2(ctrl1_xl):
+    """m/s² per LSB at the FS_XL bits [3:2] of CTRL1_XL."""
+    return MG_PER_LSB[(ctrl1_xl >> 2) & 3] * 1e-3 * G_MPS2
+
+
+def gyro_lsb_radps(ctrl2_g):
+    """rad/s per LSB at the FS_G bits [3:2] / FS_125 bit 1 of CTRL2_G."""
+    mdps = MDPS_PER_LSB_FS125 if ctrl2_g & 0x02 else MDPS_PER_LSB[(ctrl2_g >> 2) & 3]
+    return mdps * 1e-3 * np.pi / 180.0
+
 
 REGISTER_COUNT = 0x80
 READ_ONLY = {WHO_AM_I, STATUS_REG, *range(0x20, 0x2E)}
@@ -96,6 +103,7 @@ class LSM6DS3Chip:
         self.faults.maybe_nack(CHIP)
         now = self.clock()
         self._advance(now)
+        self._recovery = self.gate.waiting and self.gate.stuck  # data read now are not a measurement
         reads, delivered = [], False
         for kind, payload in segments:
             if kind == "w":
@@ -112,7 +120,7 @@ class LSM6DS3Chip:
                     self._step()
                 reads.append(bytes(data))
         if delivered:
-            self.faults.record(FAULT_SATURATION)
+            self.faults.record(SATURATION)
         return reads
 
     def _step(self):
@@ -140,15 +148,15 @@ class LSM6DS3Chip:
             return (flags if self.gate.visible(now) else 0), False
         for sensor in (self.accel, self.gyro):
             if sensor.owns(register):
-                self.gate.end()
+                self.gate.end(recovered=True)  # outputs read during a stuck episode: the master's recovery
                 sensor.fresh = False
                 if (register - sensor.out) % 2 == 0:
                     sensor.low_read.add(register)
                 else:
                     sensor.low_read.discard(register - 1)
                 newly = sensor.saturated and not sensor.saturation_delivered
-                sensor.saturation_delivered |= newly
-                return self.regs[register], newly
+                sensor.saturation_delivered |= sensor.saturated
+                return self.regs[register], newly and not self._recovery
         return self.regs[register], False
 
     def _advance(self, now):
