@@ -2,9 +2,12 @@
 
 import argparse
 import io
+import json
 import os
+import signal
 import socket
-import threading
+import subprocess
+import sys
 import time
 from pathlib import Path
 
@@ -16,7 +19,9 @@ from magfg.commands.localize import localize
 from magfg.io.estimates import read_estimates_csv
 from magfg.core.evaluation import evaluate
 from magfg.live.emulated import draw_emulated_rig
+from magfg.emulation import SimClock
 from magfg.live.epm_sources import FileLineSource, UdpLineSource, parse_source_spec, recording_source, simulated_source
+from magfg.live.epm_sources import LineSource
 from magfg.live.pairing import OUT_OF_ORDER, Pairer, PairingSettings
 from magfg.live.pipeline import run_pipeline
 from magfg.live.pose_stream import MAX_LINE_BYTES, LineSplitter, PoseLineError, format_pose_line, parse_pose_line
@@ -52,7 +57,13 @@ def test_good_line_parses_in_si_world_frame():
     (b"[1, 2]", "not a JSON object", "list"),
     (b'{"position": [[0,0,0],[0,0,0]], "axis": [[0,0,1],[0,0,1]]}', "missing field", "'t'"),
     (b'{"t": "soon", "position": [], "axis": []}', "bad field", "finite number"),
-    (b'{"t": NaN, "position": [], "axis": []}', "bad field", "finite number"),
+    (b'{"t": NaN, "position": [], "axis": []}', "bad number", "NaN is not a finite number"),
+    (b'{"t": 1e999, "position": [], "axis": []}', "bad number", "overflows a float64"),
+    (b'{"t": ' + b"9" * 400 + b', "position": [], "axis": []}', "bad number", "400 characters"),
+    (b'{"t": 1, "x": ' + b"1" * 5000 + b"}", "bad number", "5000 characters"),
+    (b"[" * 50000 + b"]" * 50000, "line too long", "limit"),
+    (b'{"t": 1, "x": ' + b"[" * 20000 + b"]" * 20000 + b"}", "too deeply nested", "limit 8"),
+    (b'{"t": 1, "x": ' + b"[" * 9 + b"]" * 9 + b"}", "too deeply nested", "limit 8"),
     (b'{"t": 1, "axis": [[0,0,1],[0,0,1]]}', "missing field", "'position'"),
     (b'{"t": 1, "position": [[0,0,0]], "axis": [[0,0,1]]}', "wrong number of EPMs", "1 EPM(s), expected 2"),
     (b'{"t": 1, "position": [[0,0],[0,0,0]], "axis": [[0,0,1],[0,0,1]]}', "bad field", "position[0] must be 3 numbers"),
@@ -66,6 +77,21 @@ def test_malformed_lines_raise_a_clear_reason(line, kind, words):
         parse_pose_line(line, n_epms=2)
     assert caught.value.kind == kind
     assert words in str(caught.value)
+
+
+def test_brackets_inside_strings_do_not_count_as_nesting():
+    line = GOOD[:-1] + ', "note": "[[[[[[[[[[{{{{{{ \\" ]]]"}'
+    assert parse_pose_line(line, n_epms=2).t == 12.5
+
+
+def test_anything_a_line_raises_is_a_pose_line_error(monkeypatch):
+    def explode(*args, **kwargs):
+        raise RecursionError("maximum recursion depth exceeded")
+
+    monkeypatch.setattr("magfg.live.pose_stream.json.loads", explode)
+    with pytest.raises(PoseLineError) as caught:
+        parse_pose_line(GOOD, n_epms=2)
+    assert caught.value.kind == "unreadable" and "RecursionError" in str(caught.value)
 
 
 def test_line_splitter_reassembles_chunks_and_skips_the_rest_of_a_long_line():
@@ -179,6 +205,22 @@ def test_unpaired_readings_are_counted_by_reason():
     assert accounts[EPM].balanced
 
 
+def test_a_pose_far_out_of_line_with_the_clock_is_dropped_and_does_not_poison_later_poses():
+    pairer = Pairer(PairingSettings(epm_tolerance=0.02, imu_tolerance=0.01))
+    assert pairer.add_epm(pose(0.00, 0.2), now=0.001)
+    assert not pairer.add_epm(pose(5000.0, 0.2), now=0.01)  # stamped 5000 s ahead: refused at once
+    assert not pairer.add_epm(pose(-20.0, 0.2), now=0.015)  # 20 s behind its arrival
+    assert pairer.add_epm(pose(0.02, 0.2), now=0.021)  # the next good pose is in order
+    pairer.add_imu(imu(0.01))
+    pairer.add_mag(mag(0.01))
+    pairer.add_imu(imu(0.03))
+    (sample,) = pairer.pop_ready(now=0.03) + pairer.flush()
+    assert sample.t == 0.01
+    epm = pairer.accounts[EPM]
+    assert epm.dropped[pairer.out_of_line] == 2 and OUT_OF_ORDER not in epm.dropped
+    assert epm.used == 2 and epm.balanced
+
+
 def test_each_imu_reading_is_used_once_and_anchors_wait_at_most_max_wait():
     pairer = Pairer(PairingSettings(epm_tolerance=0.02, imu_tolerance=0.015, max_wait=0.2))
     pairer.add_epm(pose(0.0, 0.2))
@@ -192,14 +234,18 @@ def test_each_imu_reading_is_used_once_and_anchors_wait_at_most_max_wait():
     assert dict(pairer.accounts[MAGNETOMETER].dropped) == {pairer.no_imu: 1}
 
 
-# --- short real-time runs on emulated chips --------------------------------------------------------
+# --- simulated-clock runs on emulated chips (deterministic: no wall-clock time) -------------------
+
+T0 = 1000.0  # s, the simulated monotonic clock at the start of a run
+
 
 @pytest.fixture(scope="module")
 def faulty_run(rig):
-    """4 s emulated run with every fault kind at 5 %, through the smoother."""
+    """4 s emulated run with every fault kind at 5 %, through the smoother, on a simulated clock."""
     emulated = draw_emulated_rig(rig, n_epms=2, seconds=4.0, seed=3, fault_rate=0.05)
     estimator = FixedLagLocalizer(rig, emulated.epm_moment)
-    result = run_pipeline(EmulatedSensors(emulated, rig.rate), simulated_source(emulated), estimator, seconds=4.0)
+    result = run_pipeline(EmulatedSensors(emulated, rig.rate), simulated_source(emulated), estimator, seconds=4.0,
+                          clock=SimClock(T0))
     return emulated, result
 
 
@@ -212,7 +258,7 @@ def test_emulated_run_produces_estimates_near_the_truth(faulty_run, rig):
     evaluation = evaluate(recording, result.estimates)
     assert evaluation.position_error[-1] < 2e-3 and evaluation.angle_error_deg[-1] < 1.0
     latencies = result.latencies
-    assert np.all(latencies > 0) and np.median(latencies) < 0.5
+    assert np.all(latencies >= 0) and np.median(latencies) < 0.5
 
 
 def test_emulated_run_accounts_for_every_reading(faulty_run):
@@ -229,35 +275,48 @@ def test_emulated_run_accounts_for_every_reading(faulty_run):
     assert mag_account.used == result.estimator_account.used  # the estimator's own count
 
 
-def test_emulated_run_fault_counts_match_the_injected_faults_exactly(faulty_run):
-    _, result = faulty_run
+def check_faults_match(result):
     assert set(result.faults) == {"LSM6DS3", "MLX90395"}
     assert result.faults == result.injected
-    injected = {kind for counts in result.injected.values() for kind in counts}
-    assert {"EREMOTEIO", "ENXIO", "stuck_drdy"} <= injected  # faults did happen
     for stream, chip in ((MAGNETOMETER, "MLX90395"), (IMU, "LSM6DS3")):
         reader = result.stages[stream]["reader"]
         assert reader.dropped[STUCK_READ] == result.faults[chip].get("stuck_drdy", 0)  # one lost reading per fault
 
 
+def test_emulated_run_fault_counts_match_the_injected_faults_exactly(faulty_run):
+    _, result = faulty_run
+    check_faults_match(result)
+    injected = {kind for counts in result.injected.values() for kind in counts}
+    assert {"EREMOTEIO", "ENXIO", "stuck_drdy"} <= injected  # faults did happen
+
+
+def test_the_same_seed_gives_the_same_run(faulty_run, rig):
+    emulated, first = faulty_run
+    again = run_pipeline(EmulatedSensors(emulated, rig.rate), simulated_source(emulated),
+                         FixedLagLocalizer(rig, emulated.epm_moment), seconds=4.0, clock=SimClock(T0))
+    assert again.faults == first.faults and again.accounts[MAGNETOMETER].summary() == first.accounts[MAGNETOMETER].summary()
+    np.testing.assert_array_equal([e.position for e in again.estimates], [e.position for e in first.estimates])
+
+
 class SlowEstimator:
-    """An online estimator that takes 40 ms per sample: the solver falls behind 50 Hz."""
+    """An online estimator that takes 40 ms of the simulated clock per sample: the solver falls behind 50 Hz."""
 
     block = 1
 
-    def __init__(self):
+    def __init__(self, clock):
         self.account = SampleAccount()
+        self.clock = clock
 
     def push(self, sample):
-        time.sleep(0.04)
+        self.clock.sleep(0.04)
         self.account.record(sample)
 
 
 def test_queue_overflow_is_counted_and_reported(rig):
     emulated = draw_emulated_rig(rig, n_epms=2, seconds=2.0, seed=1, fault_rate=0.0)
-    stream = io.StringIO()
-    result = run_pipeline(EmulatedSensors(emulated, rig.rate), simulated_source(emulated), SlowEstimator(),
-                          seconds=2.0, queue_size=4, view=LiveView(stream))
+    stream, clock = io.StringIO(), SimClock(T0)
+    result = run_pipeline(EmulatedSensors(emulated, rig.rate), simulated_source(emulated), SlowEstimator(clock),
+                          seconds=2.0, queue_size=4, view=LiveView(stream, clock=clock), clock=clock)
     overflowed = sum(result.stages[s]["reader"].dropped[QUEUE_OVERFLOW] for s in (MAGNETOMETER, IMU))
     assert overflowed > 20
     assert "solver falling behind" in stream.getvalue()
@@ -266,6 +325,7 @@ def test_queue_overflow_is_counted_and_reported(rig):
 
 
 def test_replayed_recording_pairs_exactly_and_matches_offline_estimates(rig):
+    """The real reader process (real time): the outcome does not depend on timing, every sample pairs."""
     recording = simulate(SimulationSpec(n_epms=2, seconds=2.0, seed=5))
     estimator = make_online_estimator("ekf", rig, recording.epm_moment, block=10)
     result = run_pipeline(ReplayedSensors.of(recording), recording_source(recording), estimator)
@@ -277,81 +337,238 @@ def test_replayed_recording_pairs_exactly_and_matches_offline_estimates(rig):
     np.testing.assert_array_equal([e.position for e in result.estimates], [e.position for e in offline])
 
 
-class PipedPoses(FileLineSource):
-    """EPM poses of an emulated rig written as JSON lines into a pipe, in real time, by a thread."""
+class TimedLines(LineSource):
+    """A line stream whose lines (bytes) arrive at given monotonic times, as a UDP or stdin sender's would."""
 
-    def __init__(self, emulated):
-        self.read_fd, self.write_fd = os.pipe()
-        super().__init__(2, fd=self.read_fd, description="pipe")
-        self.emulated, self.done = emulated, threading.Event()
+    def __init__(self, n_epms, timed_lines):
+        super().__init__(n_epms, "test stream")
+        self.timed_lines = sorted(timed_lines, key=lambda tl: tl[0])
 
-    def start(self, t0):
-        self.thread = threading.Thread(target=self._send, args=(t0,), daemon=True)
-        self.thread.start()
-
-    def _send(self, t0):
-        e = self.emulated
-        for t, position, axis in zip(t0 + e.path_t, e.epm_position, e.epm_axis):
-            if self.done.wait(max(0.0, t - time.monotonic())):
-                break
-            os.write(self.write_fd, format_pose_line(EpmPose(float(t), position, axis)).encode())
-        os.close(self.write_fd)
-
-    def close(self):
-        self.done.set()
-        self.thread.join(timeout=5)
-        os.close(self.read_fd)
+    def poll(self, now):
+        lines = [line for t, line in self.timed_lines if t <= now]
+        self.timed_lines = [(t, line) for t, line in self.timed_lines if t > now]
+        self.finished = not self.timed_lines
+        return self._parse(lines)
 
 
-def test_poses_from_a_line_stream_pair_and_localize(rig):
+MALFORMED = {  # kind -> a line of that kind
+    "empty line": b"",
+    "not UTF-8": b"\xff\xfe",
+    "not JSON": b"{'t': 1}",
+    "not a JSON object": b"[1, 2]",
+    "missing field": b'{"t": 1}',
+    "bad field": b'{"t": "soon", "position": [], "axis": []}',
+    "bad number": b'{"t": ' + b"7" * 500 + b"}",
+    "too deeply nested": b"[" * 30000 + b"]" * 30000,
+    "line too long": b"[" * 70000,
+    "wrong number of EPMs": b'{"t": 1, "position": [[0,0,0]], "axis": [[0,0,1]]}',
+    "implausible value": b'{"t": 1, "position": [[250,0,0],[0,0,0]], "axis": [[0,0,1],[0,0,1]]}',
+}
+
+
+def test_malformed_and_future_stamped_poses_are_counted_and_the_run_goes_on(rig):
     emulated = draw_emulated_rig(rig, n_epms=2, seconds=3.0, seed=3, fault_rate=0.0)
+    clock = SimClock(T0)
+    t0 = T0  # the simulated reader is ready at once
+    lines = [(t0 + t, format_pose_line(EpmPose(t0 + t, p, a)).encode())
+             for t, p, a in zip(emulated.path_t, emulated.epm_position, emulated.epm_axis)]
+    bad = [(t0 + 0.5 + 0.1 * i, line) for i, line in enumerate(MALFORMED.values())]
+    future = [(t0 + 1.003, format_pose_line(EpmPose(t0 + 9000.0, emulated.epm_position[50], emulated.epm_axis[50])).encode())]
+    source = TimedLines(2, lines + bad + future)
     stream = io.StringIO()
-    source = PipedPoses(emulated)
     result = run_pipeline(EmulatedSensors(emulated, rig.rate), source, FixedLagLocalizer(rig, emulated.epm_moment),
-                          seconds=3.0, view=LiveView(stream))
-    assert not source.thread.is_alive()
-    mag_stages = result.stages[MAGNETOMETER]
-    assert len(result.samples) >= 0.9 * mag_stages["reader"].read and result.balanced
-    assert source.account.read > 100 and not source.account.dropped  # every line parsed
+                          seconds=3.0, view=LiveView(stream, clock=clock), clock=clock)
+    assert result.balanced
+    assert dict(source.account.dropped) == {f"malformed: {kind}": 1 for kind in MALFORMED}
+    epm = result.stages[EPM]["pairing"]
+    assert epm.dropped[Pairer().out_of_line] == 1
+    assert OUT_OF_ORDER not in epm.dropped  # the future-stamped pose poisoned nothing after it
     assert result.accounts[EPM].used > 0.9 * len(result.samples)
+    late = [s for s in result.samples if s.t > 1.1]
+    assert len(late) > 80  # poses after the future-stamped one are used
+    text = stream.getvalue()
+    assert "+9e+03 s out of line with the clock" in text and "CLOCK_MONOTONIC" in text
     recording = session_recording(result.samples, emulated.epm_moment, rig.gravity_world,
                                   (emulated.rotation, emulated.position))
     assert evaluate(recording, result.estimates).position_error[-1] < 2e-3
-    assert "no EPM pose" not in stream.getvalue()
 
 
 # --- the command ---------------------------------------------------------------------------------
 
-def run_command(*argv):
+def parse(*argv):
     parser = argparse.ArgumentParser(prog="magfg live")
     live.configure(parser)
-    return live.run(parser.parse_args(list(argv)))
+    return parser.parse_args(list(argv))
+
+
+def run_command(*argv, clock=None):
+    return live.run(parse(*argv), clock=clock)
 
 
 def test_command_records_a_session_that_replays_to_the_same_estimates(tmp_path, capsys):
     out, rec = tmp_path / "est.csv", tmp_path / "rec.h5"
     code = run_command("--emulate", "--seconds", "3", "--fault-rate", "0.02", "--seed", "2", "--out", str(out),
-                       "--record", str(rec), "--quiet")
+                       "--record", str(rec), "--quiet", clock=SimClock(T0))
     printed = capsys.readouterr().out
     assert code == 0, printed
     assert "balanced: yes" in printed and "exact match" in printed and "MISMATCH" not in printed
-    assert "final position error" in printed
+    assert "final position error" in printed and "quality: " in printed
     recording = read_recording(rec)
     assert recording.has_truth and recording.attrs["source"] == "magfg live"
-    t, position, _ = read_estimates_csv(out)
-    assert len(t) >= 2
+    t, position, _, quality = read_estimates_csv(out, with_quality=True)
+    assert len(t) >= 2 and set(quality) <= {"ok", "poor_fit", "unobservable", "outlier_rejected", "no_data"}
     estimates, account, _ = localize(recording, "smoother", block=20, progress=False)
     np.testing.assert_allclose([e.t for e in estimates], t)
     np.testing.assert_allclose([e.position for e in estimates], position, atol=1e-9)
 
 
-def test_missing_bus_and_bad_options_are_clear_errors(capsys):
+def test_fault_rate_0_3_ends_with_exit_0_and_an_exact_fault_match(tmp_path, capsys):
+    code = run_command("--emulate", "--seconds", "20", "--fault-rate", "0.3", "--seed", "1", "--quiet",
+                       "--method", "ekf", "--block", "10", clock=SimClock(T0))
+    printed = capsys.readouterr().out
+    assert code == 0, printed
+    assert printed.count("exact match") == 2 and "MISMATCH" not in printed and "balanced: yes" in printed
+
+
+def test_every_option_of_an_emulated_run(tmp_path, capsys, rig):
+    cal = tmp_path / "cal.toml"
+    cal.write_text("[mag]\noffset_T = [0.0, 0.0, 0.0]\ngain = [[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]]\n"
+                   "rms_residual_T = 1e-7\nsamples = 10\n[accel]\noffset_mps2 = [0.0, 0.0, 0.0]\n"
+                   "scale = [1.0, 1.0, 1.0]\ngravity_mps2 = 9.81\nrms_residual_mps2 = 0.01\nsamples = 10\n")
+    out = tmp_path / "est.csv"
+    code = run_command("--emulate", "--seconds", "4", "--seed", "4", "--epms", "3", "--method", "smoother",
+                       "--block", "10", "--lag", "1.5", "--calibration", str(cal), "--queue-size", "64",
+                       "--epm-tolerance", "0.03", "--imu-tolerance", "0.015", "--out", str(out), clock=SimClock(T0))
+    captured = capsys.readouterr()
+    assert code == 0, captured.out
+    assert "3 EPMs, seed 4" in captured.out and "unpaired: no IMU reading within 0.015 s" not in captured.err
+    t, _, _ = read_estimates_csv(out)
+    assert np.allclose(np.diff(t), 10 / rig.rate, atol=0.005)  # one estimate per block of 10 samples
+    assert "Hz" in captured.err  # the status line (no --quiet)
+
+
+def test_bus_options_reach_the_sensors_and_the_pose_source(tmp_path, monkeypatch):
+    monkeypatch.setattr(live, "open_bus", lambda number: io.BytesIO())
+    recording = simulate(SimulationSpec(n_epms=2, seconds=1.0, seed=5))
+    from magfg.io.recording import write_recording
+    write_recording(tmp_path / "arms.h5", recording)
+    rig = live.load_rig()
+    args = parse("--bus", "3", "--imu-address", "0x6B", "--mag-address", "0x0D", "--seconds", "5",
+                 "--epm-source", f"recording:{tmp_path / 'arms.h5'}")
+    sensors, source, moment, truth, seconds, text = live._setup(args, rig)
+    assert (sensors.bus, sensors.imu_address, sensors.mag_address) == (3, 0x6B, 0x0D)
+    assert source.description.startswith("recording") and seconds == 5 and truth is None
+    np.testing.assert_array_equal(moment, recording.epm_moment)
+    args = parse("--bus", "3", "--epm-source", "udp:0")
+    with pytest.raises(ValueError, match="port 1..65535"):
+        live._setup(args, rig)
+    _, source, _, _, _, text = live._setup(parse("--bus", "3", "--epm-source", "udp:39871"), rig)
+    with source:
+        assert isinstance(source, UdpLineSource) and "until Ctrl-C" in text
+    monkeypatch.setattr(sys, "stdin", io.TextIOWrapper(io.BytesIO(), encoding="utf-8"))
+    read_fd, write_fd = os.pipe()
+    monkeypatch.setattr(sys.stdin, "fileno", lambda: read_fd)
+    _, source, _, _, _, _ = live._setup(parse("--bus", "3"), rig)
+    assert isinstance(source, FileLineSource) and source.fd == read_fd
+    os.close(read_fd), os.close(write_fd)
+
+
+def test_missing_bus_and_bad_options_are_clear_errors(tmp_path, capsys):
     number = next(n for n in range(200, 256) if not Path(f"/dev/i2c-{n}").exists())
     assert run_command("--bus", str(number), "--quiet") == 2
     assert f"/dev/i2c-{number} does not exist" in capsys.readouterr().err
-    assert run_command("--emulate", "--epm-source", "stdin") == 2
-    assert "--epm-source is for --bus" in capsys.readouterr().err
-    assert run_command("--bus", "1", "--fault-rate", "0.1") == 2
-    assert "--fault-rate is for --emulate" in capsys.readouterr().err
-    assert run_command("--emulate", "--out", "/no/such/folder/est.csv") == 2
-    assert "does not exist" in capsys.readouterr().err
+    for argv, words in [
+        (("--emulate", "--epm-source", "stdin"), "--epm-source is for --bus"),
+        (("--bus", "1", "--fault-rate", "0.1"), "--fault-rate is for --emulate"),
+        (("--emulate", "--out", "/no/such/folder/est.csv"), "does not exist"),
+        (("--emulate", "--epms", "7"), "--epms must be 1..6"),
+        (("--emulate", "--queue-size", "0"), "--queue-size must be at least 1"),
+        (("--emulate", "--out", str(tmp_path / "a"), "--record", str(tmp_path / "a")), "the same file"),
+        (("--bus", "1", "--epm-source", f"recording:{tmp_path / 'r.h5'}", "--record", str(tmp_path / "r.h5")),
+         "is the input recording"),
+        (("--emulate", "--calibration", str(tmp_path / "none.toml")), "none.toml"),
+    ]:
+        assert run_command(*argv) == 2, argv
+        assert words in capsys.readouterr().err, argv
+
+
+def test_two_interrupts_write_the_estimates_and_a_readable_record(tmp_path, capsys, monkeypatch):
+    """Ctrl-C twice, 50 ms apart on the simulated clock, in the middle of a run."""
+    made = live.make_online_estimator
+    clock = SimClock(T0)
+
+    class Interrupted:
+        def __init__(self, inner):
+            self.inner, self.block, self.account, self.pushed = inner, inner.block, inner.account, 0
+
+        def push(self, sample):
+            self.pushed += 1
+            if self.pushed == 70:
+                signal.raise_signal(signal.SIGINT)
+                clock.sleep(0.05)
+                signal.raise_signal(signal.SIGINT)
+            return self.inner.push(sample)
+
+    monkeypatch.setattr(live, "make_online_estimator", lambda *a, **k: Interrupted(made(*a, **k)))
+    out, rec = tmp_path / "est.csv", tmp_path / "rec.h5"
+    code = run_command("--emulate", "--seconds", "20", "--out", str(out), "--record", str(rec), "--quiet",
+                       "--method", "ekf", clock=clock)
+    captured = capsys.readouterr()
+    assert code == 0, captured.out
+    assert "interrupted (2 stop request(s))" in captured.out and "balanced: yes" in captured.out
+    assert "already stopping" in captured.err
+    recording = read_recording(rec)
+    assert 70 <= recording.n_samples < 200  # stopped soon after the interrupt, everything paired kept
+    t, _, _ = read_estimates_csv(out)
+    assert len(t) == recording.n_samples // 20
+
+
+# --- real processes and real signals: outputs survive whatever the timing ----------------------------
+
+def magfg_live(*argv):
+    return subprocess.Popen([sys.executable, "-m", "magfg.cli", "live", *argv], stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True)
+
+
+def wait_for_rows(path, rows, process, timeout=120.0):
+    """Wait until the estimate CSV at ``path`` holds ``rows`` data rows (a wait, not a race)."""
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        assert process.poll() is None, process.communicate()
+        if path.exists() and len(path.read_text().splitlines()) > rows:
+            return
+        time.sleep(0.05)
+    raise AssertionError(f"{path} did not reach {rows} rows within {timeout} s")
+
+
+def test_a_real_double_ctrl_c_keeps_the_estimates_and_the_record(tmp_path):
+    out, rec = tmp_path / "est.csv", tmp_path / "rec.h5"
+    process = magfg_live("--emulate", "--seconds", "600", "--method", "ekf", "--out", str(out),
+                         "--record", str(rec), "--quiet")
+    try:
+        wait_for_rows(out, 3, process)
+        process.send_signal(signal.SIGINT)
+        time.sleep(0.05)
+        process.send_signal(signal.SIGINT)
+        stdout, stderr = process.communicate(timeout=120)
+    finally:
+        process.kill()
+    assert process.returncode == 0, stdout + stderr
+    assert "balanced: yes" in stdout and "interrupted" in stdout
+    recording = read_recording(rec)
+    t, _, _ = read_estimates_csv(out)
+    assert len(t) >= 3 and recording.n_samples >= 60 and t[-1] <= recording.t[-1]
+
+
+def test_sigkill_leaves_a_readable_estimate_csv_and_record(tmp_path):
+    out, rec = tmp_path / "est.csv", tmp_path / "rec.h5"
+    process = magfg_live("--emulate", "--seconds", "600", "--method", "ekf", "--out", str(out),
+                         "--record", str(rec), "--quiet")
+    try:
+        wait_for_rows(out, 4, process)
+    finally:
+        process.kill()
+        process.communicate()
+    t, _, _ = read_estimates_csv(out)
+    recording = read_recording(rec)
+    assert len(t) >= 4 and recording.n_samples >= 50 and recording.n_samples % 50 == 0

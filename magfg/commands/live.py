@@ -1,20 +1,22 @@
 """magfg live --emulate | --bus N: localize live from the sensors, with an account of every reading.
 
 Sensors are read in a separate process, paired by time with the EPM poses, and fed to the
-fixed-lag smoother (default) or the paper's EKF; a status line on stderr shows progress;
-at the end the estimates go to --out, the session to --record, and the account is printed.
+fixed-lag smoother (default) or the paper's EKF; a status line on stderr shows progress.
+The estimates go to --out row by row and the session to --record in flushed chunks as
+they are made, so an interrupted or killed run keeps what it collected; at the end the
+account is printed. Ctrl-C and SIGTERM stop the run, however often they come.
 """
 
-import signal
 import sys
-from contextlib import contextmanager
+import time
 from pathlib import Path
 
 import numpy as np
 
 from magfg.calibration.sensors import CalibrationError, load_calibration
 from magfg.drivers import open_bus
-from magfg.io.estimates import write_estimates_csv
+from magfg.io.estimates import EstimateCsvWriter
+from magfg.io.recording_writer import RecordingWriter
 from magfg.core.evaluation import evaluate
 from magfg.live.emulated import draw_emulated_rig
 from magfg.live.epm_sources import FileLineSource, UdpLineSource, parse_source_spec, recording_source, simulated_source
@@ -23,9 +25,10 @@ from magfg.live.pipeline import run_pipeline
 from magfg.live.reader import EmulatedSensors, HardwareSensors
 from magfg.live.report import account_lines, estimate_lines, fault_lines, faults_match, stuck_reads_match
 from magfg.live.session import session_recording
+from magfg.live.stopping import StopRequests, stop_on_signals
 from magfg.live.view import LiveView
 from magfg.estimators.online import ONLINE_METHODS, make_online_estimator
-from magfg.io.recording import RecordingError, read_recording, write_recording
+from magfg.io.recording import RecordingError, read_recording
 from magfg.core.rig import load_rig
 
 DEFAULT_EMULATED_SECONDS = 20.0
@@ -105,6 +108,13 @@ def _check_args(args, rig):
         raise ValueError("--fault-rate is for --emulate; real buses bring their own faults")
     _check_output(args.out, "--out")
     _check_output(args.record, "--record")
+    if args.out and args.record and Path(args.out).resolve() == Path(args.record).resolve():
+        raise ValueError(f"--out and --record are the same file {args.out}")
+    kind, value = parse_source_spec(args.epm_source or "stdin")
+    if kind == "recording":
+        for path, option in ((args.out, "--out"), (args.record, "--record")):
+            if path and Path(path).resolve() == Path(value).resolve():
+                raise ValueError(f"{option} {path} is the input recording of --epm-source")
 
 
 def _setup(args, rig):
@@ -134,27 +144,62 @@ def _setup(args, rig):
     return sensors, source, moment, None, args.seconds, text
 
 
-def _report(args, result, estimator, moment, rig, truth):
-    """Print the outcome; write the outputs; return the exit code."""
+class _Sink:
+    """An incremental output: each item written as it comes; the first failure is reported and ends it."""
+
+    def __init__(self, writer, put, option, view):
+        self.writer, self.put, self.option, self.view = writer, put, option, view
+        self.error = None
+
+    def __call__(self, item):
+        if self.writer is None or self.error is not None:
+            return
+        try:
+            self.put(item)
+        except (OSError, RecordingError) as exc:
+            self._fail(exc)
+
+    def _fail(self, exc):
+        self.error = str(exc)
+        self.view.warn(f"{self.option}: could not write, no more is written: {exc}")
+
+    def close(self):
+        if self.writer is None:
+            return
+        try:
+            self.writer.close()
+        except (OSError, RecordingError) as exc:
+            if self.error is None:
+                self._fail(exc)
+
+
+def _open_outputs(args, moment, rig, truth, view):
+    """(estimate sink, record sink), opened before the run so that every estimate and sample is kept."""
+    csv = EstimateCsvWriter(args.out) if args.out else None
+    estimates = _Sink(csv, csv and csv.write, "--out", view)
+    attrs = {"source": "magfg live", "emulated": int(args.emulate), "method": args.method}
+    if args.emulate:
+        attrs.update(seed=args.seed, fault_rate=args.fault_rate)
+    h5 = RecordingWriter(args.record, moment, rig.gravity_world, attrs, truth) if args.record else None
+    return estimates, _Sink(h5, h5 and h5.append, "--record", view)
+
+
+def _report(args, result, estimator, moment, rig, truth, outputs):
+    """Print the outcome and where the outputs went; return the exit code."""
     print(f"{len(result.samples)} samples paired, {len(result.estimates)} estimates ({args.method})"
-          + (" — interrupted" if result.interrupted else ""))
+          + (f" — interrupted ({result.stop_requests} stop request(s))" if result.interrupted else ""))
     if result.reader_error:
         print(f"  the reader stopped: {result.reader_error}")
     if not result.estimates and getattr(estimator, "last_init", None) is not None:
         print(f"  no fix yet: {estimator.last_init.reason}")
     for line in estimate_lines(result):
         print("  " + line)
-    recording = None
-    if result.samples:
-        attrs = {"source": "magfg live", "emulated": int(args.emulate), "method": args.method}
-        if args.emulate:
-            attrs.update(seed=args.seed, fault_rate=args.fault_rate)
-        recording = session_recording(result.samples, moment, rig.gravity_world, truth, attrs)
     if truth is not None and result.estimates:
+        recording = session_recording(result.samples, moment, rig.gravity_world, truth)
         print("  against the emulated truth:")
         for line in evaluate(recording, result.estimates).summary_lines():
             print("    " + line)
-    written = _write_outputs(args, result, recording, truth)
+    written = _output_lines(args, outputs, truth)
     for line in account_lines(result) + fault_lines(result):
         print(line)
     if not written:
@@ -163,55 +208,44 @@ def _report(args, result, estimator, moment, rig, truth):
     return 0 if ok else 1
 
 
-def _write_outputs(args, result, recording, truth):
-    """Write --out and --record; a failure is reported and does not hide the rest. True if all were written."""
-    ok = True
-    if args.out:
-        try:
-            write_estimates_csv(args.out, result.estimates)
-            print(f"  estimates written to {args.out}")
-        except OSError as exc:
-            print(f"  could not write {args.out}: {exc}", file=sys.stderr)
-            ok = False
-    if args.record:
-        if recording is None:
+def _output_lines(args, outputs, truth):
+    """Say where --out and --record went; True if every output was written whole."""
+    estimates, record = outputs
+    if estimates.writer is not None and estimates.error is None:
+        print(f"  estimates written to {args.out} ({estimates.writer.rows} rows)")
+    if record.writer is not None and record.error is None:
+        if record.writer.written:
+            print(f"  session recorded to {args.record} ({record.writer.written} samples)"
+                  + (" (with the emulated truth)" if truth is not None else ""))
+        else:
             print("  nothing to record: no sample was paired")
-            return ok
-        try:
-            write_recording(args.record, recording)
-            print(f"  session recorded to {args.record}" + (" (with the emulated truth)" if truth is not None else ""))
-        except (RecordingError, OSError) as exc:
-            print(f"  could not record the session to {args.record}: {exc}", file=sys.stderr)
-            ok = False
-    return ok
+    for sink in outputs:
+        if sink.error is not None:
+            print(f"  could not write {sink.option}: {sink.error}", file=sys.stderr)
+    return all(sink.error is None for sink in outputs)
 
 
-@contextmanager
-def _sigterm_stops_cleanly():
-    """SIGTERM ends the run like Ctrl-C (account printed, outputs written) while the pipeline runs."""
-    def interrupt(signum, frame):
-        raise KeyboardInterrupt
-
-    previous = signal.signal(signal.SIGTERM, interrupt)
-    try:
-        yield
-    finally:
-        signal.signal(signal.SIGTERM, previous)
-
-
-def run(args):
+def run(args, clock=None):
+    """The command; ``clock`` (a ``magfg.emulation.SimClock``) runs it as a deterministic simulation."""
     rig = load_rig()
     try:
         _check_args(args, rig)
         calibration = load_calibration(args.calibration) if args.calibration else None
         sensors, source, moment, truth, seconds, text = _setup(args, rig)
-        with source, _sigterm_stops_cleanly():
+        view = LiveView(status=not args.quiet, clock=clock or time.monotonic)
+        with source, stop_on_signals(StopRequests()) as stop:
             estimator = make_online_estimator(args.method, rig, moment, args.block, args.lag)
             pairing = PairingSettings(epm_tolerance=args.epm_tolerance, imu_tolerance=args.imu_tolerance)
+            outputs = _open_outputs(args, moment, rig, truth, view)
             print(f"magfg live: {text}; method {args.method}", flush=True)
-            result = run_pipeline(sensors, source, estimator, seconds=seconds, queue_size=args.queue_size,
-                                  pairing=pairing, calibration=calibration, view=LiveView(status=not args.quiet))
-        return _report(args, result, estimator, moment, rig, truth)
+            try:
+                result = run_pipeline(sensors, source, estimator, seconds=seconds, queue_size=args.queue_size,
+                                      pairing=pairing, calibration=calibration, view=view, clock=clock, stop=stop,
+                                      on_estimate=outputs[0], on_sample=outputs[1])
+            finally:
+                for sink in outputs:
+                    sink.close()
+            return _report(args, result, estimator, moment, rig, truth, outputs)
     except (RecordingError, CalibrationError, ValueError, OSError, RuntimeError) as exc:
         print(f"magfg live: error: {exc}", file=sys.stderr)
         return 2

@@ -77,7 +77,7 @@ def recording_source(recording, name="recording"):
                               recording.epm_axis, name)
 
 
-class _LineSource(_Source):
+class LineSource(_Source):
     """Shared parsing and counting of line-based sources."""
 
     def __init__(self, n_epms, description):
@@ -105,7 +105,7 @@ class _LineSource(_Source):
         return poses
 
 
-class FileLineSource(_LineSource):
+class FileLineSource(LineSource):
     """JSON lines read from a file descriptor (stdin by default); EOF finishes the source."""
 
     def __init__(self, n_epms, fd=0, description="stdin"):
@@ -125,7 +125,7 @@ class FileLineSource(_LineSource):
         return self._parse(lines)
 
 
-class UdpLineSource(_LineSource):
+class UdpLineSource(LineSource):
     """JSON lines in UDP datagrams to 127.0.0.1:``port`` (one or more lines each; 0 picks a free port)."""
 
     def __init__(self, n_epms, port):

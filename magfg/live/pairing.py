@@ -8,7 +8,11 @@ the reading is unpaired. Its IMU reading is the nearest unused one within
 a later EPM pose and a later IMU reading have arrived (nothing nearer can come), or
 ``max_wait`` after its time with what has arrived. Readings no anchor can use any more
 are dropped and counted; each stream must arrive in time order (others are dropped as
-out of order). Times are run-time seconds; all vectors as in ``magfg.core.sample.Sample``.
+out of order). An EPM pose stamped far out of line with the clock (more than
+``clock_ahead`` s after or ``clock_behind`` s before the run time it arrives at) is
+dropped under its own reason and does not move the stream's order, so one pose stamped
+in the future cannot make the later ones "out of order". Times are run-time seconds; all
+vectors as in ``magfg.core.sample.Sample``.
 """
 
 from collections import deque
@@ -28,9 +32,11 @@ class PairingSettings:
     epm_tolerance: float = 0.02  # s: one period of the arms' 50 Hz pose stream
     imu_tolerance: float = 0.02  # s: one period at the sensors' 50 Hz
     max_wait: float = 0.25  # s after an anchor's time before it is decided with what has arrived
+    clock_ahead: float = 1.0  # s: an EPM pose stamped later than this after its arrival is out of line
+    clock_behind: float = 10.0  # s: ... or earlier than this before it
 
     def __post_init__(self):
-        for name in ("epm_tolerance", "imu_tolerance", "max_wait"):
+        for name in ("epm_tolerance", "imu_tolerance", "max_wait", "clock_ahead", "clock_behind"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"pairing {name} must be positive seconds, got {getattr(self, name)}")
 
@@ -60,6 +66,8 @@ class Pairer:
         self.no_imu = f"unpaired: no IMU reading within {s.imu_tolerance:g} s"
         self.no_mag = f"unpaired: no magnetometer reading within {s.imu_tolerance:g} s"
         self.unused_pose = f"unused: no magnetometer reading within {s.epm_tolerance:g} s"
+        self.out_of_line = (f"out of line with the clock (stamped more than {s.clock_ahead:g} s ahead of "
+                            f"or {s.clock_behind:g} s behind its arrival)")
 
     def _accept(self, stream, t):
         account = self.accounts[stream]
@@ -78,9 +86,16 @@ class Pairer:
         if self._accept(IMU, reading.t):
             self._imus.append(reading)
 
-    def add_epm(self, pose):
+    def add_epm(self, pose, now=None):
+        """Take a pose that arrived at run time ``now`` (None: unknown); False if it is out of line with the clock."""
+        s = self.settings
+        if now is not None and not now - s.clock_behind <= pose.t <= now + s.clock_ahead:
+            self.accounts[EPM].read += 1
+            self.accounts[EPM].drop(self.out_of_line)
+            return False
         if self._accept(EPM, pose.t):
             self._poses.append([pose, False])
+        return True
 
     @property
     def undecided(self):

@@ -6,6 +6,9 @@ queue is full the reading is dropped and counted ("queue overflow"), never waite
 Queue protocol: ``Ready(t0)``, then ``Delivery`` items, then ``End``; the final
 ``ReaderReport`` (the reader's own account, the drivers' fault counts and, when
 emulating, the injectors' tallies) goes over a second queue. Every wait has a timeout.
+Sensor sets open on the host's clock, or on a simulated one (``open(clock)``, a
+``magfg.emulation.SimClock``) for ``sim_reader.SimulatedReader``, which runs the same
+loop in the main process with no wall-clock time at all.
 """
 
 import multiprocessing
@@ -41,6 +44,18 @@ class ReaderReport:
 
 # --- sensor sets (built in the main process, opened in the reader) -------------------------------
 
+def timing(clock=None):
+    """(clock, sleep, wait(stop, s) -> stopped): the host's monotonic clock, or the simulated ``clock``."""
+    if clock is None:
+        return time.monotonic, time.sleep, lambda stop, seconds: stop.wait(seconds)
+
+    def wait(stop, seconds):
+        clock.sleep(seconds)
+        return stop.is_set()
+
+    return clock, clock.sleep, wait
+
+
 def _failure_reason(exc, before, after):
     """Account reason for a failed read, from the exception and the fault counts before / after it."""
     if isinstance(exc, DataReadyTimeout):
@@ -57,13 +72,14 @@ def _failure_reason(exc, before, after):
 class _DriverSensors:
     """LSM6DS3 + MLX90395 drivers on a bus, read once each per tick at ``rate`` Hz."""
 
-    def __init__(self, bus, imu_address, mag_address, rate, injectors=None, on_start=None):
+    def __init__(self, bus, imu_address, mag_address, rate, injectors=None, on_start=None, clock=None):
         self.bus = bus
         self.rate = rate
         self.injectors = injectors
         self._on_start = on_start
-        self.imu = LSM6DS3(bus, address=imu_address)
-        self.mag = MLX90395(bus, address=mag_address)
+        self.clock, sleep, self._wait = timing(clock)
+        self.imu = LSM6DS3(bus, address=imu_address, clock=self.clock, sleep=sleep)
+        self.mag = MLX90395(bus, address=mag_address, clock=self.clock, sleep=sleep)
 
     def start(self, t0):
         if self._on_start is not None:
@@ -79,16 +95,16 @@ class _DriverSensors:
     def readings(self, t_end, stop):
         """Yield (stream, reading or failure reason) until ``t_end`` (monotonic s) or ``stop``."""
         period = 1.0 / self.rate
-        next_tick = time.monotonic()
-        while not stop.is_set() and time.monotonic() < t_end:
+        next_tick = self.clock()
+        while not stop.is_set() and self.clock() < t_end:
             yield IMU, self._attempt(self.imu, lambda s: ImuReading(s.t, s.accel_mps2, s.gyro_radps, s.accel_saturated))
             yield MAGNETOMETER, self._attempt(self.mag, lambda s: MagReading(s.t, s.field_T, s.saturated))
             next_tick += period
-            delay = next_tick - time.monotonic()
+            delay = next_tick - self.clock()
             if delay > 0:
-                stop.wait(min(delay, period))
+                self._wait(stop, min(delay, period))
             else:  # fell behind (e.g. a stuck data-ready wait): restart the schedule from now
-                next_tick = time.monotonic()
+                next_tick = self.clock()
 
     def faults(self):
         return {"LSM6DS3": self.imu.faults.as_dict(), "MLX90395": self.mag.faults.as_dict()}
@@ -111,10 +127,10 @@ class HardwareSensors:
     imu_address: int = 0x6A
     mag_address: int = 0x0C
 
-    def open(self):
+    def open(self, clock=None):
         bus = open_bus(self.bus)
         try:
-            return _DriverSensors(bus, self.imu_address, self.mag_address, self.rate)
+            return _DriverSensors(bus, self.imu_address, self.mag_address, self.rate, clock=clock)
         except BaseException:
             bus.close()
             raise
@@ -127,7 +143,7 @@ class EmulatedSensors:
     emulated: object  # EmulatedRig
     rate: float
 
-    def open(self):
+    def open(self, clock=None):
         from magfg.emulation import EmulatedBus, FaultInjector, FaultRates, LSM6DS3Chip, MLX90395Chip
         from magfg.live.emulated import Physics
 
@@ -136,17 +152,20 @@ class EmulatedSensors:
         seed = self.emulated.seed
         injectors = {"LSM6DS3": FaultInjector(rates, seed=seed + 1), "MLX90395": FaultInjector(rates, seed=seed + 2)}
         physics = Physics(self.emulated, noise_seed=seed + 3)
-        bus = EmulatedBus(LSM6DS3Chip(physics, faults=injectors["LSM6DS3"]),
-                          MLX90395Chip(physics, faults=injectors["MLX90395"]))
-        return _DriverSensors(bus, 0x6A, 0x0C, self.rate, injectors, on_start=lambda t0: setattr(physics, "t0", t0))
+        chip_clock = timing(clock)[0]
+        bus = EmulatedBus(LSM6DS3Chip(physics, faults=injectors["LSM6DS3"], clock=chip_clock),
+                          MLX90395Chip(physics, faults=injectors["MLX90395"], clock=chip_clock))
+        return _DriverSensors(bus, 0x6A, 0x0C, self.rate, injectors, on_start=lambda t0: setattr(physics, "t0", t0),
+                              clock=clock)
 
 
 class _Replay:
     """A recording's readings, each released at its replay time (``readings.replay_times``)."""
 
-    def __init__(self, spec):
+    def __init__(self, spec, clock=None):
         self.spec = spec
         self.times = None
+        self.clock, _, self._wait = timing(clock)
 
     def start(self, t0):
         self.times = replay_times(self.spec.t, t0)
@@ -156,8 +175,8 @@ class _Replay:
         for i, t in enumerate(self.times):
             if stop.is_set() or t > t_end:
                 return
-            while (delay := t - time.monotonic()) > 0:
-                if stop.wait(delay):
+            while (delay := t - self.clock()) > 0:
+                if self._wait(stop, delay):
                     return
             gyro = np.zeros(3) if s.gyro is None else s.gyro[i]
             yield IMU, ImuReading(float(t), s.accel[i], gyro, bool(s.accel_saturated[i]))
@@ -189,36 +208,50 @@ class ReplayedSensors:
         return cls(recording.t, recording.accel, recording.mag, recording.gyro,
                    recording.flags("mag_saturated"), recording.flags("accel_saturated"))
 
-    def open(self):
-        return _Replay(self)
+    def open(self, clock=None):
+        return _Replay(self, clock)
 
 
 # --- the reader process -----------------------------------------------------------------------------
 
+class ReaderTally:
+    """The reader's bookkeeping of each outcome: its per-stream account, running totals, failure streaks."""
+
+    def __init__(self, report):
+        self.report = report
+        self.failed = self.overflowed = 0
+        self.in_a_row = {MAGNETOMETER: 0, IMU: 0}
+
+    def take(self, stream, outcome, put):
+        """Account one reading (or failure reason); ``put(Delivery)`` raises queue.Full. False: give up."""
+        account = self.report.accounts[stream]
+        account.read += 1
+        if isinstance(outcome, str):
+            account.drop(outcome)
+            self.failed += 1
+            self.in_a_row[stream] += 1
+            if self.in_a_row[stream] >= MAX_CONSECUTIVE_FAILURES:
+                self.report.error = f"{stream}: {self.in_a_row[stream]} reads in a row failed (last: {outcome}); stopped"
+                return False
+            return True
+        self.in_a_row[stream] = 0
+        try:
+            put(Delivery(stream, outcome, self.failed, self.overflowed))
+        except queue.Full:
+            account.drop(QUEUE_OVERFLOW)
+            self.overflowed += 1
+        return True
+
+
 def _read_loop(sensors, t_end, data, stop, report):
-    failed = overflowed = 0
-    in_a_row = {MAGNETOMETER: 0, IMU: 0}
+    tally = ReaderTally(report)
     parent = multiprocessing.parent_process()
     for stream, outcome in sensors.readings(t_end, stop):
         if parent is not None and not parent.is_alive():
             report.error = "the main process is gone; stopped"
             return
-        account = report.accounts[stream]
-        account.read += 1
-        if isinstance(outcome, str):
-            account.drop(outcome)
-            failed += 1
-            in_a_row[stream] += 1
-            if in_a_row[stream] >= MAX_CONSECUTIVE_FAILURES:
-                report.error = f"{stream}: {in_a_row[stream]} reads in a row failed (last: {outcome}); stopped"
-                return
-            continue
-        in_a_row[stream] = 0
-        try:
-            data.put_nowait(Delivery(stream, outcome, failed, overflowed))
-        except queue.Full:
-            account.drop(QUEUE_OVERFLOW)
-            overflowed += 1
+        if not tally.take(stream, outcome, data.put_nowait):
+            return
 
 
 def reader_main(spec, seconds, data, results, stop):

@@ -2,6 +2,7 @@
 
 import numpy as np
 
+from magfg.core.estimate import quality_summary
 from magfg.drivers.i2c import FAULT_STUCK_DRDY
 from magfg.live.readings import IMU, MAGNETOMETER
 from magfg.live.view import sigmas
@@ -64,7 +65,7 @@ def estimate_lines(result):
     last = result.estimates[-1]
     text = (f"final pose at t = {last.t:.2f} s: position {np.round(1e3 * last.position, 3)} mm (world), "
             f"quaternion (w,x,y,z) {np.round(last.quaternion_wxyz, 4)}")
-    lines = [text]
+    lines = [text, f"  {quality_summary(result.estimates)}" + ("" if last.ok else f"; the last is {last.quality}: {last.reason}")]
     if last.covariance is not None:
         s_rot, s_pos = sigmas(last.covariance)
         lines.append(f"  uncertainty: σ position {1e3 * s_pos:.3f} mm, σ rotation {np.degrees(s_rot):.3f} deg")

@@ -3,14 +3,16 @@
 It shows run time, estimator status, the latest pose (position mm, world frame; quaternion
 w, x, y, z world from sensor), its uncertainty (σ position mm and σ rotation deg: the
 largest standard deviation over directions, from the estimate's covariance), the rate of
-samples reaching the estimator and the readings dropped so far. Warnings (solver falling
-behind, malformed EPM lines) are printed on their own line, with or without the status line.
+samples reaching the estimator, the readings dropped so far, the estimates that are not
+``ok`` by quality, and the EPM poses dropped as out of line with the clock. Warnings
+(solver falling behind, malformed EPM lines, a pose stamped far from the clock) are printed
+on their own line at once, with or without the status line.
 """
 
 import shutil
 import sys
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -28,6 +30,8 @@ class ViewState:
     samples: int  # samples given to the estimator so far
     dropped: int  # readings dropped so far, all reasons
     overflowed: int  # of which: queue overflows
+    qualities: dict = field(default_factory=dict)  # quality -> estimates so far (core.estimate.quality_counts)
+    out_of_line: int = 0  # EPM poses dropped as stamped far out of line with the clock
 
 
 def sigmas(covariance):
@@ -52,6 +56,11 @@ def format_state(state, rate):
             parts.append(f"σp {1e3 * s_pos:.3f} mm σθ {np.degrees(s_rot):.3f}°")
     parts.append(f"{rate:.1f} Hz")
     parts.append(f"dropped {state.dropped}" + (f" ({state.overflowed} queue overflow)" if state.overflowed else ""))
+    not_ok = [f"{n} {q}" for q, n in state.qualities.items() if n and q != "ok"]
+    if not_ok:
+        parts.append(f"estimates {state.qualities.get('ok', 0)} ok, " + ", ".join(not_ok))
+    if state.out_of_line:
+        parts.append(f"EPM clock: {state.out_of_line} poses out of line")
     if e is not None:
         parts.append("q [" + " ".join(f"{v:+.4f}" for v in e.quaternion_wxyz) + "]")
     return "  ".join(parts)
