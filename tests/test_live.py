@@ -2,7 +2,6 @@
 
 import argparse
 import io
-import json
 import os
 import signal
 import socket
@@ -572,3 +571,30 @@ def test_sigkill_leaves_a_readable_estimate_csv_and_record(tmp_path):
     t, _, _ = read_estimates_csv(out)
     recording = read_recording(rec)
     assert len(t) >= 4 and recording.n_samples >= 50 and recording.n_samples % 50 == 0
+
+
+def test_status_line_shows_quality_counts_and_poses_out_of_line(rig):
+    from magfg.core.estimate import Estimate, quality_counts
+    from magfg.live.view import ViewState, format_state
+
+    estimates = [Estimate(1.0, np.eye(3), np.zeros(3)), Estimate(1.4, np.eye(3), np.zeros(3), quality="poor_fit")]
+    line = format_state(ViewState(t=2.0, status="tracking", estimate=estimates[-1], samples=40, dropped=3,
+                                  overflowed=0, qualities=quality_counts(estimates), out_of_line=2), rate=50.0)
+    assert "estimates 1 ok, 1 poor_fit" in line and "EPM clock: 2 poses out of line" in line
+    quiet = format_state(ViewState(t=2.0, status="", estimate=None, samples=0, dropped=0, overflowed=0), rate=0.0)
+    assert "estimates" not in quiet and "EPM clock" not in quiet
+
+
+def test_malformed_datagrams_of_each_kind_are_counted(rig):
+    kinds = {kind: line for kind, line in MALFORMED.items() if kind != "line too long"}  # longer than a datagram
+    with UdpLineSource(2, port=0) as source, socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as sender:
+        for line in kinds.values():
+            sender.sendto(line + b"\n", ("127.0.0.1", source.port))
+        sender.sendto(GOOD.encode(), ("127.0.0.1", source.port))
+        poses, deadline = [], time.monotonic() + 10.0
+        while source.account.read < len(kinds) + 1 and time.monotonic() < deadline:  # a wait for loopback delivery
+            poses += source.poll(0.0)
+            time.sleep(0.01)
+    assert [p.t for p in poses] == [12.5]
+    assert dict(source.account.dropped) == {f"malformed: {kind}": 1 for kind in kinds}
+    assert source.account.passed == 1
