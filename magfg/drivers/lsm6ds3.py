@@ -167,9 +167,10 @@ class LSM6DS3:
         """The next sample (:class:`ImuSample`); raises :class:`DataReadyTimeout` if stuck.
 
         Data-ready is stuck when a status poll begun after the ``drdy_timeout_s`` bound
-        still shows XLDA/GDA low. The driver then reads the output block once, discarding
-        it (this releases a BDU lock left by a torn read and re-arms data-ready), and only
-        when that recovery read went through counts the fault and raises.
+        still shows XLDA/GDA low. The driver then reads the whole output block once and
+        discards it (completing any output pair that block data update may hold half read,
+        and clearing the data-ready state), and only when that recovery read went through
+        counts the fault and raises; a recovery that fails raises the bus error instead.
         """
         ready = STATUS_XLDA | STATUS_GDA
         deadline = self._clock() + self.drdy_timeout_s

@@ -231,7 +231,8 @@ class MLX90395:
         """Wait for DRDY; stuck when a status poll begun after the bound still shows it low.
 
         Recovery: exit (aborts the measurement; burst mode is started again before the
-        next read). The fault is counted once the exit went through, then raised.
+        next read). The fault is counted once the exit went through, then raised; an exit
+        that fails raises the bus error instead.
         """
         deadline = self._clock() + self.drdy_timeout_s
         while True:
