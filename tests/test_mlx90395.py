@@ -170,3 +170,16 @@ def test_a_device_that_does_not_acknowledge_reset_is_not_taken_for_an_mlx90395()
 def test_settings_too_slow_for_the_timeout_are_refused():
     with pytest.raises(ValueError, match="conversion takes"):
         MLX90395(EmulatedBus(), osr=3, dig_filt=7, drdy_timeout_s=0.1)
+
+
+def test_stuck_data_ready_in_burst_mode_exits_then_restarts_the_burst():
+    faults = FaultInjector(seed=5)
+    mag, chip, bus, clock = setup(constant_field([2e-3, 0, 0]), faults=faults, burst=True)
+    faults.rates = FaultRates(stuck=1.0)
+    with pytest.raises(DataReadyTimeout):
+        mag.read()
+    assert chip.mode is None  # the driver's recovery: exit
+    faults.rates = FaultRates()
+    sample = mag.read()  # burst started again first
+    assert sample.status.burst_mode and sample.field_T[0] == pytest.approx(2e-3, abs=2.5e-6)
+    assert mag.faults.as_dict() == {"stuck_drdy": 1} == dict(chip.faults.tally)
