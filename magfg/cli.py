@@ -1,11 +1,16 @@
-"""The ``magfg`` command line: one subcommand per module in ``magfg.commands``."""
+"""The ``magfg`` command line: one subcommand per module in ``magfg.commands``.
+
+Start-up is cheap: the commands are listed here with their one-line help, and only the
+chosen command's module is imported (it imports its heavy dependencies itself).
+"""
 
 import argparse
 import importlib
+import os
+import signal
 import sys
 
 from magfg import __version__
-from magfg.io.recording import RecordingError
 
 COMMANDS = {
     "demo": "Simulate a recording, localize it, print the errors (the built-in example).",
@@ -17,29 +22,61 @@ COMMANDS = {
     "live": "Localize live from the I²C sensors (or emulated chips) and the arms' EPM poses.",
 }
 
+EXIT_BROKEN_PIPE = 128 + signal.SIGPIPE  # what a shell reports for a process that SIGPIPE ended
 
-def build_parser():
-    parser = argparse.ArgumentParser(prog="magfg", description=__doc__)
+
+def chosen_command(argv):
+    """The subcommand named in ``argv`` (the first word that is not an option), or None."""
+    word = next((a for a in argv if not a.startswith("-")), None)
+    return word if word in COMMANDS else None
+
+
+def build_parser(command=None):
+    """The ``magfg`` parser; only ``command``'s module is imported and its options configured."""
+    parser = argparse.ArgumentParser(prog="magfg", description=__doc__.split("\n\n")[0])
     parser.add_argument("--version", action="version", version=f"magfg {__version__}")
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
     for name, help_text in COMMANDS.items():
-        module = importlib.import_module(f"magfg.commands.{name}")
-        command = sub.add_parser(name, help=help_text, description=help_text)
-        module.configure(command)
-        command.set_defaults(run=module.run)
+        command_parser = sub.add_parser(name, help=help_text, description=help_text)
+        if name == command:
+            module = importlib.import_module(f"magfg.commands.{name}")
+            module.configure(command_parser)
+            command_parser.set_defaults(run=module.run)
     return parser
 
 
-def main(argv=None):
-    args = build_parser().parse_args(argv)
+def _run(argv):
+    args = build_parser(chosen_command(argv)).parse_args(argv)
     try:
         return args.run(args)
-    except (RecordingError, ValueError, OSError) as exc:
+    except BrokenPipeError:
+        raise
+    except (ValueError, OSError) as exc:  # RecordingError and CalibrationError are ValueErrors
         print(f"magfg {args.command}: error: {exc}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
         print(f"magfg {args.command}: interrupted", file=sys.stderr)
         return 130
+
+
+def main(argv=None):
+    """Run ``magfg`` with ``argv`` (default: the process's); return the exit status.
+
+    A reader that closes standard output early (``magfg info rec.h5 | head -1``) ends the
+    run quietly with status 128 + SIGPIPE, as it would end ``cat``.
+    """
+    argv = sys.argv[1:] if argv is None else list(argv)
+    try:
+        try:
+            return _run(argv)
+        finally:
+            sys.stdout.flush()  # a closed pipe shows up here, not at interpreter exit
+    except BrokenPipeError:
+        # Python flushes stdout again at exit: point it at /dev/null so that flush is quiet.
+        devnull = os.open(os.devnull, os.O_WRONLY)
+        os.dup2(devnull, sys.stdout.fileno())
+        os.close(devnull)
+        return EXIT_BROKEN_PIPE
 
 
 if __name__ == "__main__":

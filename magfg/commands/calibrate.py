@@ -6,6 +6,7 @@ from pathlib import Path
 import numpy as np
 
 from magfg.calibration.sensors import Calibration, fit_accel, fit_mag, save_calibration
+from magfg.commands.arguments import finite, output_file
 
 MAG_COLUMNS = ("bx_applied_T", "by_applied_T", "bz_applied_T", "bx_reading_T", "by_reading_T", "bz_reading_T")
 ACCEL_COLUMNS = ("ax_mps2", "ay_mps2", "az_mps2")
@@ -28,27 +29,39 @@ def configure(parser):
     )
     parser.add_argument("--out", required=True, metavar="cal.toml", help="calibration file to write (TOML)")
     parser.add_argument(
-        "--gravity", type=float, default=None, metavar="M_PER_S2", help="|g| at the bench, m/s² (default: the rig's)"
+        "--gravity", type=finite, default=None, metavar="M_PER_S2", help="|g| at the bench, m/s² (default: the rig's)"
     )
 
 
 def read_columns(path, columns):
-    """(rows, len(columns)) floats from a CSV with a header naming ``columns`` (any order, extra columns ignored)."""
-    with Path(path).open(newline="") as handle:
-        reader = csv.DictReader(handle)
-        missing = [c for c in columns if c not in (reader.fieldnames or [])]
-        if missing:
-            raise ValueError(f"{path}: missing column(s) {', '.join(missing)}; the header must name {', '.join(columns)}")
-        rows = []
-        for line, row in enumerate(reader, start=2):
-            try:
-                rows.append([float(row[c]) for c in columns])
-            except (TypeError, ValueError):
-                raise ValueError(f"{path}, line {line}: expected numbers in {', '.join(columns)}, got {row}") from None
+    """(rows, len(columns)) floats from a UTF-8 CSV (byte-order mark allowed) with a header naming ``columns``.
+
+    Columns may come in any order; extra columns are ignored.
+    """
+    try:
+        with Path(path).open(newline="", encoding="utf-8-sig") as handle:
+            reader = csv.reader(handle)
+            header = [name.strip() for name in next(reader, [])]
+            missing = [c for c in columns if c not in header]
+            if missing:
+                raise ValueError(f"{path}: missing column(s) {', '.join(missing)}; "
+                                 f"the header must name {', '.join(columns)}")
+            index = [header.index(c) for c in columns]
+            rows = []
+            for line, row in enumerate(reader, start=2):
+                if not row:
+                    continue
+                try:
+                    rows.append([float(row[i]) for i in index])
+                except (IndexError, ValueError):
+                    raise ValueError(f"{path}, line {line}: expected numbers in {', '.join(columns)}, got {row}") from None
+    except UnicodeDecodeError as exc:
+        raise ValueError(f"{path}: not UTF-8 text ({exc})") from None
     return np.array(rows, dtype=float).reshape(-1, len(columns))
 
 
 def run(args):
+    output_file(args.out, "--out", inputs=[args.mag_pairs, args.accel_static])
     pairs = read_columns(args.mag_pairs, MAG_COLUMNS)
     static = read_columns(args.accel_static, ACCEL_COLUMNS)
     cal = Calibration(mag=fit_mag(pairs[:, :3], pairs[:, 3:]), accel=fit_accel(static, args.gravity))

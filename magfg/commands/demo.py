@@ -3,6 +3,7 @@
 import tempfile
 from pathlib import Path
 
+from magfg.commands.arguments import output_folder, positive
 from magfg.commands.info import describe
 from magfg.commands.localize import localize
 from magfg.io.estimates import write_estimates_csv
@@ -12,13 +13,13 @@ from magfg.sim.simulator import SimulationSpec, simulate
 
 
 def configure(parser):
-    parser.add_argument("--seconds", type=float, default=60.0, help="simulated duration in s (default 60)")
+    parser.add_argument("--seconds", type=positive, default=60.0, help="simulated duration in s (default 60)")
     parser.add_argument("--seed", type=int, default=4, help="random seed (default 4)")
     parser.add_argument("--out", default=None, help="folder for the recording and estimates (default a temporary one)")
 
 
 def run(args):
-    folder = Path(args.out or tempfile.mkdtemp(prefix="magfg-demo-"))
+    folder = output_folder(args.out, "--out") or Path(tempfile.mkdtemp(prefix="magfg-demo-"))
     folder.mkdir(parents=True, exist_ok=True)
     recording_path = folder / "demo.h5"
     write_recording(recording_path, simulate(SimulationSpec(n_epms=2, seconds=args.seconds, seed=args.seed)))

@@ -3,6 +3,7 @@
 import sys
 import time
 
+from magfg.commands.arguments import output_file, positive, positive_int, refuse_inapplicable
 from magfg.core.estimate import quality_summary
 from magfg.estimators.batch import batch_refine
 from magfg.io.estimates import write_estimates_csv
@@ -21,11 +22,12 @@ def configure(parser):
     parser.add_argument("--method", choices=METHODS, default="smoother",
                         help="smoother: fixed-lag factor graph (real time); batch: whole-recording LM; "
                              "ekf: the paper's EKF from T0 = I (default smoother)")
-    parser.add_argument("--block", type=int, default=rig.block,
+    parser.add_argument("--block", type=positive_int, default=rig.block,
                         help=f"samples (EPM configurations) per pose key or EKF update (default {rig.block})")
-    parser.add_argument("--lag", type=float, default=SmootherSettings.lag,
-                        help=f"smoother window in s (default {SmootherSettings.lag:g})")
-    parser.add_argument("--static", action="store_true", help="batch: the sensor did not move (tight pose chain)")
+    parser.add_argument("--lag", type=positive, default=None,
+                        help=f"smoother only: window in s (default {SmootherSettings.lag:g})")
+    parser.add_argument("--static", action="store_true", default=None,
+                        help="batch only: the sensor did not move (tight pose chain)")
     parser.add_argument("--out", help="estimate CSV to write (t,x,y,z,qw,qx,qy,qz, covariance)")
     parser.add_argument("--quiet", action="store_true", help="no progress bar")
 
@@ -51,16 +53,24 @@ def localize(recording, method, block, lag=None, static=False, progress=True):
     return estimates, estimator.account, notes
 
 
+def check_args(args):
+    """Refuse options that do not apply to --method and outputs that would overwrite the input."""
+    refuse_inapplicable({"--lag": (args.lag, ("smoother",)), "--static": (args.static, ("batch",))},
+                        args.method, "--method")
+    output_file(args.out, "--out", inputs=[args.recording])
+
+
 def run(args):
+    check_args(args)
     recording = read_recording(args.recording)
     start = time.perf_counter()
-    estimates, account, notes = localize(recording, args.method, args.block, lag=args.lag, static=args.static,
+    estimates, account, notes = localize(recording, args.method, args.block, lag=args.lag, static=bool(args.static),
                                          progress=not args.quiet)
     elapsed = time.perf_counter() - start
-    if args.out:
+    if args.out is not None:
         write_estimates_csv(args.out, estimates)
     print(f"{args.method}: {len(estimates)} estimates from {args.recording} in {elapsed:.2f} s"
-          + (f", written to {args.out}" if args.out else ""))
+          + (f", written to {args.out}" if args.out is not None else ""))
     print("  " + account.summary())
     print("  " + quality_summary(estimates))
     for note in notes:

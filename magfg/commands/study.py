@@ -7,8 +7,8 @@ Chunk results are cached under DIR/cache, so a rerun or an interrupted run is ch
 
 import dataclasses
 import time
-from pathlib import Path
 
+from magfg.commands.arguments import output_folder, refuse_inapplicable
 from magfg.core.rig import load_rig
 from magfg.studies import conditioning, motion, observability, observer, observer10k
 from magfg.studies.parallel import BACKENDS, Execution
@@ -24,7 +24,7 @@ STUDIES = {
 
 
 def _common(parser):
-    parser.add_argument("--out", type=Path, required=True,
+    parser.add_argument("--out", required=True,
                         help="output directory: summary.json, figures, report.md; cache in OUT/cache")
     parser.add_argument("--quick", action="store_true", help="small sizes: seconds instead of minutes (smoke tests)")
     parser.add_argument("--seed", type=int, help="random seed (default 0)")
@@ -90,6 +90,14 @@ def params_for(module, args):
     return params
 
 
+def check_args(args):
+    """Refuse options that do not apply together; return --out as a Path."""
+    refuse_inapplicable({"--address": (args.address, ("dask", "ray"))}, args.backend, "--backend")
+    if args.fresh and args.no_cache:
+        raise ValueError("--fresh recomputes cached chunks, --no-cache uses no cache: give one of them")
+    return output_folder(args.out, "--out")
+
+
 def execution_for(args, out):
     return Execution(jobs=args.jobs, backend=args.backend, address=args.address,
                      cache_dir=None if args.no_cache else out / "cache", fresh=args.fresh,
@@ -97,18 +105,19 @@ def execution_for(args, out):
 
 
 def run(args):
+    out_root = check_args(args)
     single = len(args.study_names) == 1
-    execution = execution_for(args, args.out)
+    execution = execution_for(args, out_root)
     index = ["# magfg paper studies", ""]
     for name in args.study_names:
         module = STUDIES[name]
-        out = args.out if single else args.out / name
+        out = out_root if single else out_root / name
         start = time.perf_counter()
         module.run(params_for(module, args), out, execution)
         seconds = time.perf_counter() - start
         print(f"magfg study {name}: {seconds:.1f} s, wrote {out / 'report.md'}")
         index += [f"## [{name}]({name}/report.md) ({seconds:.0f} s)", "", comparison_table(out / "report.md"), ""]
     if not single:
-        (args.out / "report.md").write_text("\n".join(index) + "\n")
-        print(f"magfg study all: index {args.out / 'report.md'}")
+        (out_root / "report.md").write_text("\n".join(index) + "\n")
+        print(f"magfg study all: index {out_root / 'report.md'}")
     return 0
