@@ -6,6 +6,11 @@ Accelerometer (sensor frame, m/s²): ``reading = scale * a + offset`` per axis, 
 from static poses, where ``|a| = |g|``: an algebraic fit of the axis-aligned ellipsoid,
 refined by nonlinear least squares on ``|a| − |g|``; applied as
 ``a = (reading − offset) / scale``.
+
+Both fits check their input before fitting and their answer after: fields within the
+magnetometer's range and spread well above its noise, specific force near |g|, a gain,
+scale and offset that a working sensor can have. Readings in other units (mT, gauss, g),
+all zero, or from a dead sensor are refused with a message saying which check failed.
 """
 
 import tomllib
@@ -16,6 +21,16 @@ import numpy as np
 from scipy.optimize import least_squares
 
 from magfg.core.rig import load_rig
+
+
+# Plausibility bounds: a sensor outside them is miswired, or its data are in other units.
+MIN_SPREAD_IN_NOISE = 10.0  # applied fields must span ≥ this × the Hall noise along every direction
+HALL_GAIN_RANGE = (0.5, 2.0)  # singular values of the fitted Hall gain matrix
+SINGULAR = 1e-6  # smallest / largest singular value below which a fitted gain is singular
+STATIC_FORCE_RANGE = (0.5, 1.5)  # |reading| of a static accelerometer, in units of |g|
+ACCEL_SCALE_RANGE = (0.9, 1.1)  # fitted accelerometer scale per axis
+ACCEL_OFFSET_MAX = 0.1  # fitted accelerometer offset per axis, in units of |g|
+GRAVITY_RANGE = (9.7, 9.9)  # m/s²: |g| on Earth's surface is 9.78–9.83
 
 
 class CalibrationError(ValueError):
@@ -75,37 +90,88 @@ def _points(array, name, min_rows):
     return points
 
 
-def fit_mag(applied_T, reading_T):
+def _within_range(points, limit, unit, name):
+    peak = float(np.max(np.abs(points)))
+    if peak > limit:
+        raise CalibrationError(f"{name} reach {peak:.3g}, beyond the sensor's ±{limit:g} {unit} range: "
+                               f"are they in {unit}?")
+
+
+def fit_mag(applied_T, reading_T, rig=None):
     """Least-squares Hall calibration from (K, 3) applied fields and (K, 3) readings, T, sensor frame."""
+    sensor = (rig or load_rig()).magnetometer
     applied = _points(applied_T, "applied fields", 4)
     reading = _points(reading_T, "readings", 4)
     if len(applied) != len(reading):
         raise CalibrationError(f"{len(applied)} applied fields but {len(reading)} readings")
-    spread = np.linalg.svd(applied - applied.mean(axis=0), compute_uv=False)
+    _within_range(applied, sensor.range, "T", f"applied fields ({sensor.part})")
+    _within_range(reading, sensor.range, "T", f"readings ({sensor.part})")
+    spread = np.linalg.svd(applied - applied.mean(axis=0), compute_uv=False) / np.sqrt(len(applied))
     if spread[-1] <= 1e-9 * spread[0]:
         raise CalibrationError("applied fields do not span three dimensions: apply fields along all three axes")
+    if spread[-1] < MIN_SPREAD_IN_NOISE * sensor.noise:
+        raise CalibrationError(
+            f"applied fields spread only {spread[-1] * 1e6:.3g} µT rms along their weakest direction, less than "
+            f"{MIN_SPREAD_IN_NOISE:g} × the {sensor.part} noise ({sensor.noise * 1e6:g} µT): apply stronger fields "
+            "(are they in tesla?)")
     design = np.column_stack([applied, np.ones(len(applied))])
     solution, *_ = np.linalg.lstsq(design, reading, rcond=None)
     residual = reading - design @ solution
+    gain = solution[:3].T
+    singular_values = np.linalg.svd(gain, compute_uv=False)
+    if singular_values[-1] <= SINGULAR * singular_values[0]:
+        raise CalibrationError("the fitted Hall gain is singular: the readings do not follow the applied fields "
+                               "(a dead or stuck sensor, or mismatched pairs?)")
+    if singular_values[-1] < HALL_GAIN_RANGE[0] or singular_values[0] > HALL_GAIN_RANGE[1]:
+        raise CalibrationError(
+            f"the fitted Hall gain has singular values {singular_values[-1]:.3g}..{singular_values[0]:.3g}, outside "
+            f"{HALL_GAIN_RANGE[0]:g}..{HALL_GAIN_RANGE[1]:g} for a working sensor: are readings and applied fields "
+            "in the same units?")
     return MagCalibration(
         offset_T=solution[3],
-        gain=solution[:3].T,
+        gain=gain,
         rms_residual_T=float(np.sqrt(np.mean(residual**2))),
         samples=len(applied),
     )
 
 
-def fit_accel(readings_mps2, gravity_mps2=None):
+def _check_static(readings, g, imu):
+    _within_range(readings, imu.accel_range, "m/s²", f"static accelerometer readings ({imu.part})")
+    ratio = np.linalg.norm(readings, axis=1) / g
+    bad = (ratio < STATIC_FORCE_RANGE[0]) | (ratio > STATIC_FORCE_RANGE[1])
+    if np.any(bad):
+        first = int(np.argmax(bad))
+        raise CalibrationError(
+            f"{np.count_nonzero(bad)} of {len(readings)} static accelerometer readings have |a| outside "
+            f"{STATIC_FORCE_RANGE[0]:g}..{STATIC_FORCE_RANGE[1]:g} × |g| = {g:g} m/s², first reading {first + 1} "
+            f"with {ratio[first] * g:.3g} m/s²: a static sensor reads about |g| (are they in m/s², not g?)")
+
+
+def _check_accel_fit(offset, scale, g):
+    if np.any(scale < ACCEL_SCALE_RANGE[0]) or np.any(scale > ACCEL_SCALE_RANGE[1]):
+        raise CalibrationError(f"the fitted accelerometer scale {np.round(scale, 4).tolist()} is outside "
+                               f"{ACCEL_SCALE_RANGE[0]:g}..{ACCEL_SCALE_RANGE[1]:g} for a working sensor")
+    if np.any(np.abs(offset) > ACCEL_OFFSET_MAX * g):
+        raise CalibrationError(f"the fitted accelerometer offset {np.round(offset, 4).tolist()} m/s² exceeds "
+                               f"{ACCEL_OFFSET_MAX:g} × |g| on some axis, implausible for a working sensor")
+
+
+def fit_accel(readings_mps2, gravity_mps2=None, rig=None):
     """Per-axis offset and scale from (K, 3) static readings, m/s², sensor frame.
 
     The poses must show each axis both up and down (six-position or more); |g| defaults
     to the rig's gravity.
     """
+    rig = rig or load_rig()
     readings = _points(readings_mps2, "static accelerometer readings", 6)
-    g = float(np.linalg.norm(load_rig().gravity_world)) if gravity_mps2 is None else float(gravity_mps2)
+    g = float(np.linalg.norm(rig.gravity_world)) if gravity_mps2 is None else float(gravity_mps2)
+    if not GRAVITY_RANGE[0] <= g <= GRAVITY_RANGE[1]:
+        raise CalibrationError(f"|g| = {g:g} m/s² is not Earth's gravity ({GRAVITY_RANGE[0]:g}..{GRAVITY_RANGE[1]:g} m/s²)")
+    _check_static(readings, g, rig.imu)
     # Algebraic fit: sum_i alpha_i r_i² + beta_i r_i = 1, alpha_i = 1 / (k s_i²), beta_i = -2 alpha_i b_i.
     design = np.column_stack([readings**2, readings])
-    if np.linalg.matrix_rank(design / np.abs(design).max(axis=0)) < 6:
+    column_size = np.abs(design).max(axis=0)
+    if np.any(column_size == 0) or np.linalg.matrix_rank(design / column_size) < 6:
         raise CalibrationError("static poses do not determine offset and scale: include each axis up and down")
     coefficients = np.linalg.lstsq(design, np.ones(len(readings)), rcond=None)[0]
     alpha, beta = coefficients[:3], coefficients[3:]
@@ -119,6 +185,7 @@ def fit_accel(readings_mps2, gravity_mps2=None):
         return np.linalg.norm((readings - params[:3]) / params[3:], axis=1) - g
 
     refined = least_squares(residual, np.concatenate([offset, scale]))
+    _check_accel_fit(refined.x[:3], refined.x[3:], g)
     return AccelCalibration(
         offset_mps2=refined.x[:3],
         scale=refined.x[3:],
