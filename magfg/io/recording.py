@@ -9,8 +9,6 @@ from dataclasses import dataclass, field
 import h5py
 import numpy as np
 
-from magfg.core.sample import Sample
-
 FORMAT = "magfg-recording"
 VERSION = 1
 
@@ -64,6 +62,8 @@ class Recording:
 
     def samples(self):
         """Iterate the recording as ``Sample`` objects, in time order."""
+        from magfg.core.sample import Sample  # here, not at the top: it pulls in scipy, which `magfg info` need not load
+
         mag_sat, acc_sat = self.flags("mag_saturated"), self.flags("accel_saturated")
         for i in range(self.n_samples):
             yield Sample(
@@ -94,6 +94,10 @@ _DATASETS = {
 }
 
 
+_FLAG_FIELDS = ("mag_saturated", "accel_saturated")
+_NUMERIC_KINDS = "fiu"  # float, signed and unsigned integer dtypes
+
+
 def write_recording(path, recording):
     """Write ``recording`` to ``path`` (validated first, so no invalid file is written)."""
     validate(recording)
@@ -110,46 +114,90 @@ def write_recording(path, recording):
 
 
 def read_recording(path):
-    """Load and validate a recording; raises ``RecordingError`` on any problem."""
+    """Load and validate a recording; raises ``RecordingError`` on any problem.
+
+    Values are read as what they are: numeric datasets must hold numbers (not strings),
+    flags bool or 0/1 integers, ``format`` a string and ``version`` an integer scalar.
+    """
     try:
         f = h5py.File(path, "r")
     except FileNotFoundError:
         raise RecordingError(f"{path}: no such file") from None
     except OSError as exc:
         raise RecordingError(f"{path}: not a readable HDF5 file ({exc})") from None
-    with f:
-        fmt = f.attrs.get("format")
-        if isinstance(fmt, bytes):
-            fmt = fmt.decode()
-        if fmt != FORMAT:
-            raise RecordingError(f"{path}: attribute 'format' is {fmt!r}, expected {FORMAT!r}")
-        version = f.attrs.get("version")
-        if version is None or int(np.asarray(version)) != VERSION:
-            raise RecordingError(f"{path}: attribute 'version' is {version!r}; this magfg reads version {VERSION}")
-        if "gravity" not in f.attrs:
-            raise RecordingError(f"{path}: attribute 'gravity' (world gravity vector, m/s²) is missing")
-        values = {"gravity": np.asarray(f.attrs["gravity"], dtype=float)}
-        for name, (h5path, required) in _DATASETS.items():
-            if h5path not in f:
-                if required:
-                    raise RecordingError(f"{path}: dataset '{h5path}' is missing")
-                continue
-            if not isinstance(f[h5path], h5py.Dataset):
-                raise RecordingError(f"{path}: '{h5path}' is a group, expected a dataset")
-            values[name] = f[h5path][()]
-        attrs = {k: v for k, v in f.attrs.items() if k not in ("format", "version", "gravity")}
     try:
-        for name in ("mag_saturated", "accel_saturated"):
-            if name in values:
-                values[name] = np.asarray(values[name]).astype(bool)
-        for name, value in values.items():
-            if name not in ("mag_saturated", "accel_saturated"):
-                values[name] = np.asarray(value, dtype=float)
-    except (TypeError, ValueError) as exc:
-        raise RecordingError(f"{path}: a dataset is not numeric ({exc})") from None
+        with f:
+            values, attrs = _read_contents(f, path)
+    except RecordingError:
+        raise
+    except (OSError, KeyError, TypeError, ValueError, RuntimeError) as exc:  # h5py on a damaged file
+        raise RecordingError(f"{path}: damaged HDF5 file ({exc})") from None
     recording = Recording(attrs=attrs, **values)
     validate(recording, source=str(path))
     return recording
+
+
+def _read_contents(f, path):
+    """({Recording field: array}, free-form attributes) from an open file, checked for type."""
+    attrs = {}
+    for key in f.attrs:
+        try:
+            attrs[key] = f.attrs[key]
+        except (OSError, TypeError, ValueError) as exc:
+            raise RecordingError(f"{path}: attribute '{key}' cannot be read ({exc})") from None
+    _check_format(path, attrs.get("format"))
+    _check_version(path, attrs.get("version"))
+    if "gravity" not in attrs:
+        raise RecordingError(f"{path}: attribute 'gravity' (world gravity vector, m/s²) is missing")
+    gravity = np.asarray(attrs["gravity"])
+    if gravity.dtype.kind not in _NUMERIC_KINDS:
+        raise RecordingError(f"{path}: attribute 'gravity' must be a finite 3-vector in m/s², got {attrs['gravity']!r}")
+    values = {"gravity": gravity.astype(float)}
+    for name, (h5path, required) in _DATASETS.items():
+        if h5path not in f:
+            if required:
+                raise RecordingError(f"{path}: dataset '{h5path}' is missing")
+            continue
+        values[name] = _read_dataset(f[h5path], path, h5path, flags=name in _FLAG_FIELDS)
+    free = {k: v for k, v in attrs.items() if k not in ("format", "version", "gravity")}
+    return values, free
+
+
+def _check_format(path, fmt):
+    if isinstance(fmt, (bytes, np.bytes_)):
+        fmt = fmt.decode("utf-8", errors="replace")
+    if not isinstance(fmt, str) or fmt != FORMAT:
+        raise RecordingError(f"{path}: attribute 'format' is {fmt!r}, expected {FORMAT!r}")
+
+
+def _check_version(path, version):
+    is_integer = isinstance(version, (int, np.integer)) and not isinstance(version, (bool, np.bool_))
+    if not is_integer or version != VERSION:
+        shown = f"an array of shape {version.shape}: {version!r}" if isinstance(version, np.ndarray) else repr(version)
+        raise RecordingError(f"{path}: attribute 'version' is {shown}; this magfg reads version {VERSION}, "
+                             "an integer scalar")
+
+
+def _read_dataset(node, path, h5path, flags):
+    """A dataset's values: float64, or bool for flags (stored as bool or 0/1 integers)."""
+    if not isinstance(node, h5py.Dataset):
+        raise RecordingError(f"{path}: '{h5path}' is a group, expected a dataset")
+    if node.shape is None:
+        raise RecordingError(f"{path}: dataset '{h5path}' is empty (no dataspace)")
+    kind = node.dtype.kind
+    if flags:
+        if kind not in "biu":
+            raise RecordingError(f"{path}: dataset '{h5path}' has dtype {node.dtype}; flags must be bool or 0/1 integers")
+        value = node[()]
+        if kind != "b":
+            stray = (value != 0) & (value != 1)
+            if np.any(stray):
+                raise RecordingError(f"{path}: dataset '{h5path}' holds {np.count_nonzero(stray)} value(s) other "
+                                     f"than 0 and 1, first {value[stray][0]!r}; flags must be bool or 0/1 integers")
+        return np.asarray(value).astype(bool)
+    if kind not in _NUMERIC_KINDS:
+        raise RecordingError(f"{path}: dataset '{h5path}' has dtype {node.dtype}, expected real numbers")
+    return np.asarray(node[()], dtype=float)
 
 
 def _fail(source, h5path, problem):
@@ -170,11 +218,20 @@ def _check_finite(source, h5path, value):
 
 def validate(rec, source="recording"):
     """Check shapes, finiteness, time order and unit plausibility; raise ``RecordingError``."""
-    g = np.asarray(rec.gravity, dtype=float)
-    if g.shape != (3,) or not np.all(np.isfinite(g)):
+    g = np.asarray(rec.gravity)
+    if g.dtype.kind not in _NUMERIC_KINDS or g.shape != (3,) or not np.all(np.isfinite(g)):
         raise RecordingError(f"{source}: attribute 'gravity' must be a finite 3-vector in m/s², got {g!r}")
     if not GRAVITY_NORM_RANGE[0] <= np.linalg.norm(g) <= GRAVITY_NORM_RANGE[1]:
         raise RecordingError(f"{source}: attribute 'gravity' has norm {np.linalg.norm(g):.3g}, expected about 9.81 m/s²")
+    for name, (h5path, _) in _DATASETS.items():
+        value = getattr(rec, name)
+        if value is None:
+            continue
+        kind = np.asarray(value).dtype.kind
+        if name in _FLAG_FIELDS and kind != "b":
+            _fail(source, h5path, f"has dtype {np.asarray(value).dtype}, expected bool flags")
+        if name not in _FLAG_FIELDS and kind not in _NUMERIC_KINDS:
+            _fail(source, h5path, f"has dtype {np.asarray(value).dtype}, expected real numbers")
     t = np.asarray(rec.t)
     if t.ndim != 1 or len(t) == 0:
         _fail(source, "t", f"must be a non-empty 1-D array of seconds, got shape {t.shape}")
