@@ -217,7 +217,12 @@ def _check_finite(source, h5path, value):
 
 
 def validate(rec, source="recording"):
-    """Check shapes, finiteness, time order and unit plausibility; raise ``RecordingError``."""
+    """Check types, shapes, finiteness, time order and unit plausibility; raise ``RecordingError``."""
+    with np.errstate(over="ignore", invalid="ignore"):  # huge values overflow to inf and fail the bounds
+        _validate(rec, source)
+
+
+def _validate(rec, source):
     g = np.asarray(rec.gravity)
     if g.dtype.kind not in _NUMERIC_KINDS or g.shape != (3,) or not np.all(np.isfinite(g)):
         raise RecordingError(f"{source}: attribute 'gravity' must be a finite 3-vector in m/s², got {g!r}")
