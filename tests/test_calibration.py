@@ -15,6 +15,7 @@ from magfg.calibration.sensors import (
     load_calibration,
     save_calibration,
 )
+from magfg.cli import main
 from magfg.commands import calibrate
 
 
@@ -156,3 +157,85 @@ def test_calibrate_command_names_missing_columns(tmp_path):
     write_csv(tmp_path / "pairs.csv", ("bx", "by", "bz"), [[0, 0, 0]])
     with pytest.raises(ValueError, match="missing column"):
         calibrate.read_columns(tmp_path / "pairs.csv", calibrate.MAG_COLUMNS)
+
+
+def unit_mistakes(rng, rig):
+    """Hall pairs and static readings of a good sensor, and the same data in the wrong units."""
+    _, _, applied, reading = hall_pairs(rng, rig)
+    g = float(np.linalg.norm(rig.gravity_world))
+    static = static_poses(rng, g, np.array([1.01, 0.99, 1.0]), np.array([0.05, 0.0, -0.05]), rig.imu.accel_noise)
+    return applied, reading, static
+
+
+@pytest.mark.parametrize(
+    "scale_applied, scale_reading, message",
+    [
+        (1e3, 1e3, r"applied fields \(MLX90395\) reach .*beyond the sensor's ±0.05 T range: are they in T\?"),  # mT
+        (1e4, 1e4, r"beyond the sensor's ±0.05 T range"),  # gauss
+        (1e30, 1e30, r"beyond the sensor's ±0.05 T range"),
+        (1.0, 0.0, r"fitted Hall gain is singular"),  # a dead sensor reading zero
+        (1.0, 3.0, r"has singular values 2\.\d+\.\.3\.\d+, outside 0\.5\.\.2"),  # readings in other units than fields
+        (1e-3, 1e-3, r"spread only .* µT rms along their weakest direction"),  # fields in kT, or far too weak
+    ],
+)
+def test_mag_fit_refuses_wrong_units_and_implausible_gains(rng, rig, scale_applied, scale_reading, message):
+    applied, reading, _ = unit_mistakes(rng, rig)
+    fit_mag(applied, reading)  # the same data in tesla fit
+    with pytest.raises(CalibrationError, match=message):
+        fit_mag(applied * scale_applied, reading * scale_reading)
+
+
+@pytest.mark.parametrize(
+    "transform, message",
+    [
+        (lambda r, g: r / g, r"36 of 36 static accelerometer readings have \|a\| outside 0.5\.\.1.5 × \|g\|"),  # in g
+        (lambda r, g: 0 * r, r"first reading 1 with 0 m/s²"),  # all zero
+        (lambda r, g: 1e30 * r, r"beyond the sensor's ±19.6133 m/s² range"),
+        (lambda r, g: 1.3 * r, r"fitted accelerometer scale \[1.3\d*, 1.2\d*, 1.3\d*\] is outside 0.9\.\.1.1"),
+        (lambda r, g: r + [1.5, 0.0, 0.0], r"fitted accelerometer offset \[1.5\d*, .*exceeds 0.1 × \|g\|"),
+    ],
+)
+def test_accel_fit_refuses_wrong_units_and_implausible_fits(rng, rig, transform, message):
+    _, _, static = unit_mistakes(rng, rig)
+    g = float(np.linalg.norm(rig.gravity_world))
+    fit_accel(static)  # the same data in m/s² fit
+    with pytest.raises(CalibrationError, match=message):
+        fit_accel(transform(static, g))
+
+
+def test_accel_fit_refuses_a_gravity_that_is_not_earths(rng, rig):
+    _, _, static = unit_mistakes(rng, rig)
+    with pytest.raises(CalibrationError, match=r"\|g\| = 1 m/s² is not Earth's gravity"):
+        fit_accel(static, gravity_mps2=1.0)
+
+
+def test_accel_fit_refuses_poses_that_never_turn_an_axis(rig):
+    """Readings in the y-z plane only: the x offset and scale are not determined (no NaN, a clear error)."""
+    angle = np.linspace(0, 2 * np.pi, 12, endpoint=False)
+    readings = 9.81 * np.column_stack([np.zeros(12), np.cos(angle), np.sin(angle)])
+    with pytest.raises(CalibrationError, match="do not determine offset and scale"):
+        fit_accel(readings)
+
+
+def test_calibrate_command_reads_csvs_with_a_byte_order_mark(rng, rig, tmp_path):
+    applied, reading, static = unit_mistakes(rng, rig)
+    write_csv(tmp_path / "pairs.csv", calibrate.MAG_COLUMNS, np.hstack([applied, reading]))
+    write_csv(tmp_path / "static.csv", calibrate.ACCEL_COLUMNS, static)
+    for name in ("pairs.csv", "static.csv"):
+        path = tmp_path / name
+        path.write_bytes(b"\xef\xbb\xbf" + path.read_bytes())
+    pairs = calibrate.read_columns(tmp_path / "pairs.csv", calibrate.MAG_COLUMNS)
+    np.testing.assert_allclose(pairs, np.hstack([applied, reading]), rtol=1e-15)
+    assert main(["calibrate", "--mag-pairs", str(tmp_path / "pairs.csv"), "--accel-static", str(tmp_path / "static.csv"),
+                 "--out", str(tmp_path / "cal.toml")]) == 0
+    assert load_calibration(tmp_path / "cal.toml").accel.samples == len(static)
+
+
+def test_calibrate_command_writes_nothing_from_readings_in_millitesla(rng, rig, tmp_path, capsys):
+    applied, reading, static = unit_mistakes(rng, rig)
+    write_csv(tmp_path / "pairs.csv", calibrate.MAG_COLUMNS, 1e3 * np.hstack([applied, reading]))
+    write_csv(tmp_path / "static.csv", calibrate.ACCEL_COLUMNS, static)
+    assert main(["calibrate", "--mag-pairs", str(tmp_path / "pairs.csv"), "--accel-static", str(tmp_path / "static.csv"),
+                 "--out", str(tmp_path / "cal.toml")]) == 2
+    assert "beyond the sensor's ±0.05 T range" in capsys.readouterr().err
+    assert not (tmp_path / "cal.toml").exists()
