@@ -3,7 +3,7 @@
 Runs each command in a fresh interpreter (``python -m magfg.cli``, what the ``magfg``
 script does) several times and prints the median and fastest wall time, and the
 modules the command imported that it should not need (gtsam, matplotlib, scipy, the
-studies). Run: python benchmarks/bench_startup.py [--repeats N]
+studies); next to them, a bare interpreter importing h5py, the least ``info`` can cost. Run: python benchmarks/bench_startup.py [--repeats N]
 """
 
 import argparse
@@ -27,11 +27,11 @@ print(" ".join(m for m in {HEAVY!r} if m in sys.modules), file=sys.stderr)
 """
 
 
-def wall_times(argv, repeats):
+def wall_times(argv, repeats, command=("-m", "magfg.cli")):
     times = []
     for _ in range(repeats):
         start = time.perf_counter()
-        subprocess.run([sys.executable, "-m", "magfg.cli", *argv], stdout=subprocess.DEVNULL, check=True)
+        subprocess.run([sys.executable, *command, *argv], stdout=subprocess.DEVNULL, check=True)
         times.append(time.perf_counter() - start)
     return times
 
@@ -50,6 +50,8 @@ def main():
     recording = str(rig_file().parent / "sample_static_m2.h5")
     baseline = wall_times(["--version"], repeats)
     print(f"python + magfg --version: median {statistics.median(baseline):.3f} s")
+    floor = wall_times([], repeats, command=("-c", "import h5py"))
+    print(f"python -c 'import h5py' (the floor for info: h5py and numpy): median {statistics.median(floor):.3f} s")
     for argv, target in ((["--help"], 0.5), (["info", recording], 0.5), (["localize", "--help"], None),
                          (["study", "--help"], None)):
         times = wall_times(argv, repeats)
