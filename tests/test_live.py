@@ -482,9 +482,10 @@ def test_missing_bus_and_bad_options_are_clear_errors(tmp_path, capsys):
         (("--emulate", "--out", "/no/such/folder/est.csv"), "does not exist"),
         (("--emulate", "--epms", "7"), "--epms must be 1..6"),
         (("--emulate", "--queue-size", "0"), "--queue-size must be at least 1"),
-        (("--emulate", "--out", str(tmp_path / "a"), "--record", str(tmp_path / "a")), "the same file"),
+        (("--emulate", "--out", str(tmp_path / "a"), "--record", str(tmp_path / "a")), "is also an input"),
+        (("--emulate", "--out", ""), "--out is empty"),
         (("--bus", "1", "--epm-source", f"recording:{tmp_path / 'r.h5'}", "--record", str(tmp_path / "r.h5")),
-         "is the input recording"),
+         "is also an input"),
         (("--emulate", "--calibration", str(tmp_path / "none.toml")), "none.toml"),
     ]:
         assert run_command(*argv) == 2, argv

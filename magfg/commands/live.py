@@ -9,11 +9,11 @@ account is printed. Ctrl-C and SIGTERM stop the run, however often they come.
 
 import sys
 import time
-from pathlib import Path
 
 import numpy as np
 
 from magfg.calibration.sensors import CalibrationError, load_calibration
+from magfg.commands.arguments import output_file
 from magfg.drivers import open_bus
 from magfg.io.estimates import EstimateCsvWriter
 from magfg.io.recording_writer import RecordingWriter
@@ -92,11 +92,6 @@ def configure(parser):
     parser.add_argument("--quiet", action="store_true", help="no live status line (warnings are still shown)")
 
 
-def _check_output(path, option):
-    if path is not None and not Path(path).resolve().parent.is_dir():
-        raise ValueError(f"{option} {path}: folder {Path(path).resolve().parent} does not exist")
-
-
 def _check_args(args, rig):
     if not 1 <= args.epms <= len(rig.epm.faces):
         raise ValueError(f"--epms must be 1..{len(rig.epm.faces)}, got {args.epms}")
@@ -106,15 +101,10 @@ def _check_args(args, rig):
         raise ValueError("--epm-source is for --bus; --emulate takes the EPM poses from the simulator")
     if not args.emulate and args.fault_rate:
         raise ValueError("--fault-rate is for --emulate; real buses bring their own faults")
-    _check_output(args.out, "--out")
-    _check_output(args.record, "--record")
-    if args.out and args.record and Path(args.out).resolve() == Path(args.record).resolve():
-        raise ValueError(f"--out and --record are the same file {args.out}")
     kind, value = parse_source_spec(args.epm_source or "stdin")
-    if kind == "recording":
-        for path, option in ((args.out, "--out"), (args.record, "--record")):
-            if path and Path(path).resolve() == Path(value).resolve():
-                raise ValueError(f"{option} {path} is the input recording of --epm-source")
+    inputs = [args.calibration] + ([value] if kind == "recording" else [])
+    output_file(args.out, "--out", inputs)
+    output_file(args.record, "--record", inputs + [args.out])
 
 
 def _setup(args, rig):
@@ -246,6 +236,8 @@ def run(args, clock=None):
                 for sink in outputs:
                     sink.close()
             return _report(args, result, estimator, moment, rig, truth, outputs)
+    except BrokenPipeError:
+        raise  # a closed stdout: magfg.cli ends quietly
     except (RecordingError, CalibrationError, ValueError, OSError, RuntimeError) as exc:
         print(f"magfg live: error: {exc}", file=sys.stderr)
         return 2
