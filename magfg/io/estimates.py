@@ -36,7 +36,8 @@ class EstimateCsvWriter:
         self._file.flush()
 
     def write(self, estimate):
-        row = [f"{v:.9g}" for v in (estimate.t, *estimate.position, *estimate.quaternion_wxyz)]
+        row = [repr(float(estimate.t))]  # exact: session clocks reach 1e5 s and more
+        row += [f"{v:.9g}" for v in (*estimate.position, *estimate.quaternion_wxyz)]
         row.append(estimate.quality)
         if estimate.covariance is None:
             row += [""] * len(COVARIANCE_HEADER)
