@@ -12,12 +12,16 @@ which checks shape and finiteness before handing it over.
   rows [norm_1 … norm_n (optional), field_1 … field_n]; it linearizes identically to the
   per-configuration factors (with Gaussian noise) at about 1/n of the Python overhead.
 - ``gravity_factor``: the unit up direction, 3 rows (dimensionless).
+
+The magnetic factors take ``field_model``, the EPMs' world-frame field model
+(``factors.field_model``; default: the point dipole).
 """
 
 import gtsam
 import numpy as np
 
-from factors.models import field_in_sensor, field_norm, gravity_direction
+from factors.dipole import summed_field_world
+from factors.models import field_and_norm_in_sensor, field_in_sensor, field_norm, gravity_direction
 
 
 def _fill_jacobian(H, J, rows):
@@ -54,7 +58,7 @@ def _pose_arrays(values, key):
     return pose.rotation().matrix(), np.asarray(pose.translation())
 
 
-def field_factor(key, mag_sensor, epm_position, epm_axis, epm_moment, noise):
+def field_factor(key, mag_sensor, epm_position, epm_axis, epm_moment, noise, field_model=summed_field_world):
     """Field of m EPMs in one configuration: mag_sensor (3,) T; epm_position (m, 3) m and
     epm_axis (m, 3), world; epm_moment (m,) A·m²."""
     measured = np.asarray(mag_sensor, dtype=float).copy()
@@ -62,7 +66,7 @@ def field_factor(key, mag_sensor, epm_position, epm_axis, epm_moment, noise):
 
     def error(this, values, H):
         R, p = _pose_arrays(values, this.keys()[0])
-        predicted, J = field_in_sensor(R, p, *epm)
+        predicted, J = field_in_sensor(R, p, *epm, field_model)
         if H is not None:
             _fill_jacobian(H, J, 3)
         return predicted - measured
@@ -70,14 +74,14 @@ def field_factor(key, mag_sensor, epm_position, epm_axis, epm_moment, noise):
     return gtsam.CustomFactor(noise, [key], error)
 
 
-def field_norm_factor(key, norm_measured, epm_position, epm_axis, epm_moment, noise):
+def field_norm_factor(key, norm_measured, epm_position, epm_axis, epm_moment, noise, field_model=summed_field_world):
     """|B| of one configuration, norm_measured in T; EPM arrays as in ``field_factor``."""
     measured = float(norm_measured)
     epm = _frozen(epm_position, epm_axis, epm_moment)
 
     def error(this, values, H):
         R, p = _pose_arrays(values, this.keys()[0])
-        predicted, J = field_norm(R, p, *epm)
+        predicted, J = field_norm(R, p, *epm, field_model)
         if H is not None:
             _fill_jacobian(H, J, 1)
         return np.array([predicted - measured])
@@ -90,7 +94,8 @@ def stacked_block_rows(n, with_norm):
     return 4 * n if with_norm else 3 * n
 
 
-def stacked_block_factor(key, mag_sensor, epm_position, epm_axis, epm_moment, noise, with_norm):
+def stacked_block_factor(key, mag_sensor, epm_position, epm_axis, epm_moment, noise, with_norm,
+                         field_model=summed_field_world):
     """All n configurations of a block: mag_sensor (n, 3) T, epm_position and epm_axis
     (n, m, 3) world, epm_moment (m,). Rows: norms (if ``with_norm``) then fields."""
     measured_field = np.asarray(mag_sensor, dtype=float).copy()
@@ -101,13 +106,14 @@ def stacked_block_factor(key, mag_sensor, epm_position, epm_axis, epm_moment, no
 
     def error(this, values, H):
         R, p = _pose_arrays(values, this.keys()[0])
-        field, J_field = field_in_sensor(R, p, *epm)
-        residual = (field - measured_field).ravel()
-        J = J_field.reshape(3 * n, 6)
         if with_norm:
-            norm, J_norm = field_norm(R, p, *epm)
-            residual = np.concatenate([norm - measured_norm, residual])
-            J = np.concatenate([J_norm.reshape(n, 6), J])
+            field, J_field, norm, J_norm = field_and_norm_in_sensor(R, p, *epm, field_model)
+            residual = np.concatenate([norm - measured_norm, (field - measured_field).ravel()])
+            J = np.concatenate([J_norm.reshape(n, 6), J_field.reshape(3 * n, 6)])
+        else:
+            field, J_field = field_in_sensor(R, p, *epm, field_model)
+            residual = (field - measured_field).ravel()
+            J = J_field.reshape(3 * n, 6)
         if H is not None:
             _fill_jacobian(H, J, rows)
         return residual

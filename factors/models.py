@@ -4,6 +4,9 @@ Pose T = (R, p): R (..., 3, 3) world-from-sensor rotation, p (..., 3) sensor pos
 the world frame (m). Jacobians are with respect to the right perturbation T·Exp(ξ),
 ξ = [ω, v] (rad, m), so they have 6 columns: d/dω then d/dv. To first order the
 perturbation moves R → R (I + [ω]×) and p → p + R v.
+
+``field_model`` is the EPMs' world-frame field model (see ``factors.field_model``); the
+default is the point dipole.
 """
 
 import numpy as np
@@ -16,33 +19,48 @@ def _rotate_to_sensor(R, vector_world):
     return np.einsum("...ji,...j->...i", R, vector_world)
 
 
-def field_in_sensor(R, p, epm_position, epm_axis, epm_moment):
+def _field_rows(R, field_world, gradient_world):
+    """Rᵀ B and its Jacobian (..., 3, 6) from the world field and gradient at p."""
+    field_sensor = _rotate_to_sensor(R, field_world)
+    d_translation = np.swapaxes(R, -1, -2) @ gradient_world @ R
+    return field_sensor, np.concatenate([hat(field_sensor), d_translation], axis=-1)
+
+
+def _norm_rows(R, field_world, gradient_world):
+    """|B| and its Jacobian (..., 1, 6) from the world field and gradient at p."""
+    norm = np.linalg.norm(field_world, axis=-1)
+    unit = field_world / norm[..., None]
+    d_translation = np.einsum("...i,...ij,...jk->...k", unit, gradient_world, R)
+    jacobian = np.concatenate([np.zeros_like(d_translation), d_translation], axis=-1)
+    return norm, jacobian[..., None, :]
+
+
+def field_in_sensor(R, p, epm_position, epm_axis, epm_moment, field_model=summed_field_world):
     """Summed EPM field in the sensor frame, Rᵀ Σ_j B_j(p), and its Jacobian.
 
     EPM arrays as in ``factors.dipole.summed_field_world`` (world frame). Returns the
     field (..., 3) in T and the Jacobian (..., 3, 6) in T/rad and T/m.
     """
     R = np.asarray(R, dtype=float)
-    field_world, gradient_world = summed_field_world(p, epm_position, epm_axis, epm_moment)
-    field_sensor = _rotate_to_sensor(R, field_world)
-    d_rotation = hat(field_sensor)
-    d_translation = np.swapaxes(R, -1, -2) @ gradient_world @ R
-    return field_sensor, np.concatenate([d_rotation, d_translation], axis=-1)
+    return _field_rows(R, *field_model(p, epm_position, epm_axis, epm_moment))
 
 
-def field_norm(R, p, epm_position, epm_axis, epm_moment):
+def field_norm(R, p, epm_position, epm_axis, epm_moment, field_model=summed_field_world):
     """Norm of the summed EPM field |Σ_j B_j(p)| in T and its Jacobian (..., 1, 6).
 
     Frame-independent: the rotation columns are zero; R is needed only to express the
     translation perturbation, which is along the sensor axes.
     """
     R = np.asarray(R, dtype=float)
-    field_world, gradient_world = summed_field_world(p, epm_position, epm_axis, epm_moment)
-    norm = np.linalg.norm(field_world, axis=-1)
-    unit = field_world / norm[..., None]
-    d_translation = np.einsum("...i,...ij,...jk->...k", unit, gradient_world, R)
-    jacobian = np.concatenate([np.zeros_like(d_translation), d_translation], axis=-1)
-    return norm, jacobian[..., None, :]
+    return _norm_rows(R, *field_model(p, epm_position, epm_axis, epm_moment))
+
+
+def field_and_norm_in_sensor(R, p, epm_position, epm_axis, epm_moment, field_model=summed_field_world):
+    """``field_in_sensor`` and ``field_norm`` from one evaluation of the field model:
+    field (..., 3), its Jacobian (..., 3, 6), norm (...,), its Jacobian (..., 1, 6)."""
+    R = np.asarray(R, dtype=float)
+    field_world, gradient_world = field_model(p, epm_position, epm_axis, epm_moment)
+    return _field_rows(R, field_world, gradient_world) + _norm_rows(R, field_world, gradient_world)
 
 
 def gravity_direction(R, up_world):

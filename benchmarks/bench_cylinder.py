@@ -1,0 +1,89 @@
+"""Cost of the exact cylinder field model against the point dipole.
+
+Prints (1) the time of one linearization of the stacked block factor (n = 20 EPM
+configurations, m = 2 EPMs), with and without the norm rows, for the dipole and the
+cylinder, and their ratio (target: cylinder ≤ 3× dipole); (2) field + gradient
+evaluations per second of both models for 1, 20 and 10,000 field points (m = 2, one core).
+Each figure is the best of several repeats, interleaved so that both models see the same
+machine load. Run: python benchmarks/bench_cylinder.py
+"""
+
+import timeit
+
+import gtsam
+import numpy as np
+from scipy.spatial.transform import Rotation
+
+from factors import make_field_model
+from factors.gtsam_factors import noise_model, stacked_block_factor, stacked_block_rows
+from magfg.core.rig import load_rig
+
+REPEATS = 9
+
+
+def scene(rig, n, rng):
+    """EPM centres 0.25 m from the workspace centre, random axes; field points in the workspace."""
+    epm_position = rng.normal(size=(n, 2, 3))
+    epm_position *= (0.5 * rig.workspace_side + rig.epm.plane_offset) / np.linalg.norm(epm_position, axis=-1,
+                                                                                          keepdims=True)
+    epm_axis = rng.normal(size=(n, 2, 3))
+    epm_axis /= np.linalg.norm(epm_axis, axis=-1, keepdims=True)
+    points = rng.uniform(-0.5, 0.5, size=(n, 3)) * rig.workspace_side
+    return points, epm_position, epm_axis, np.full(2, rig.epm.moment)
+
+
+def best_seconds(calls, number):
+    """Best seconds per call of each callable, over interleaved repeats."""
+    times = {name: [] for name in calls}
+    for _ in range(REPEATS):
+        for name, call in calls.items():
+            times[name].append(timeit.timeit(call, number=number) / number)
+    return {name: min(t) for name, t in times.items()}
+
+
+def linearization_seconds(models, rig, rng, n=20):
+    key = gtsam.symbol("x", 0)
+    _, epm_position, epm_axis, moment = scene(rig, n, rng)
+    values = gtsam.Values()
+    values.insert(key, gtsam.Pose3(gtsam.Rot3(Rotation.random(random_state=rng).as_matrix()), np.array([0.01, -0.02, 0.03])))
+    calls = {}
+    for with_norm in (False, True):
+        for name, model in models.items():
+            mag = model(values.atPose3(key).translation(), epm_position, epm_axis, moment)[0]
+            noise = noise_model(np.full(stacked_block_rows(n, with_norm), 3e-6))
+            factor = stacked_block_factor(key, mag, epm_position, epm_axis, moment, noise, with_norm, field_model=model)
+            calls[(name, with_norm)] = lambda factor=factor: factor.linearize(values)
+    return best_seconds(calls, number=200)
+
+
+def evaluation_rates(models, rig, rng):
+    rates = {}
+    for batch in (1, 20, 10_000):
+        points, epm_position, epm_axis, moment = scene(rig, batch, rng)
+        calls = {name: (lambda model=model: model(points, epm_position, epm_axis, moment)) for name, model in models.items()}
+        for name, seconds in best_seconds(calls, number=max(1, 2000 // batch)).items():
+            rates[(name, batch)] = batch / seconds
+    return rates
+
+
+def main():
+    rig = load_rig()
+    rng = np.random.default_rng(0)
+    models = {"dipole": make_field_model("dipole"),
+              "cylinder": make_field_model("cylinder", 0.5 * rig.epm.diameter, rig.epm.length)}
+    seconds = linearization_seconds(models, rig, rng)
+    print("stacked block factor, one linearization (n = 20 configurations, m = 2 EPMs):")
+    for with_norm in (False, True):
+        dipole, cylinder = seconds[("dipole", with_norm)], seconds[("cylinder", with_norm)]
+        rows = "field + norm rows" if with_norm else "field rows"
+        print(f"  {rows:17s}: dipole {dipole * 1e6:7.1f} us, cylinder {cylinder * 1e6:7.1f} us, "
+              f"ratio {cylinder / dipole:.2f} (target <= 3)")
+    print("field + gradient evaluations per second (m = 2, one core):")
+    rates = evaluation_rates(models, rig, rng)
+    for batch in (1, 20, 10_000):
+        print(f"  {batch:>6} points: dipole {rates[('dipole', batch)]:12.0f}/s, "
+              f"cylinder {rates[('cylinder', batch)]:12.0f}/s")
+
+
+if __name__ == "__main__":
+    main()
