@@ -20,9 +20,11 @@ magnet: ∂_ρ B_z = ∂_z B_ρ and ∂_ρ B_ρ = −∂_z B_z − B_ρ/ρ.
 Numerics: P and G are cancellation-prone as written (P ~ k² on the axis; γ → 0 on the
 cylinder ρ = 1); both start from Bulirsch's first step done analytically, P divided by k²
 and G scaled by |γ|, so neither has a cancellation or a division by zero anywhere outside
-the magnet. B_z sums O(1) end terms into an O((R/r)³) field, losing about log10((r/R)³)
-digits far away (1e-13 relative at 8 radii, 1e-10 at 100). Points inside, on or within
-SURFACE_MARGIN radii of a magnet raise ``InsideMagnetError``.
+the magnet. Beyond the faces (ρ < 1) B_z sums O(1) end terms into an O((R/r)³) field and
+so loses about log10((r/R)³) digits far away (against 50-digit arithmetic on the axis:
+2e-12 relative at 20 radii, 4e-11 at 100); everything else is good to a few 1e-16
+(1e-14 at 20 radii). Points inside, on or within SURFACE_MARGIN radii of a magnet raise
+``InsideMagnetError``.
 """
 
 from dataclasses import dataclass, field as dataclass_field
