@@ -27,6 +27,7 @@ so loses about log10((r/R)³) digits far away (against 50-digit arithmetic on th
 ``InsideMagnetError``.
 """
 
+import math
 from dataclasses import dataclass, field as dataclass_field
 
 import numpy as np
@@ -54,7 +55,7 @@ def cel_steps(kc_min):
     steps = 1
     while abs(em - qc) > em * CEL_TOLERANCE:
         em += qc
-        qc = 2.0 * np.sqrt(e)
+        qc = 2.0 * math.sqrt(e)
         e = qc * em
         steps += 1
     return steps
@@ -83,9 +84,8 @@ def _cel_channels(kc, q):
     b = np.concatenate([-2.0 / em[:n], 2.0 * kc, ones[:n] + 1.0])
     p = np.concatenate([em[: 2 * n], kc + q2[2 * n :]])
     for _ in range(cel_steps(kc_min) - 1):
-        inverse = 1.0 / p
-        ratio = e * inverse
-        a, b, p = a + q2 * b * inverse, 2.0 * (b + a * ratio), p + q2 * ratio
+        ratio = e / p
+        a, b, p = a + q2 * b / p, 2.0 * (b + a * ratio), p + q2 * ratio
         em += qc
         qc = 2.0 * np.sqrt(e)
         e = qc * em
