@@ -45,7 +45,8 @@ def linearization_seconds(models, rig, rng, n=20):
     key = gtsam.symbol("x", 0)
     _, epm_position, epm_axis, moment = scene(rig, n, rng)
     values = gtsam.Values()
-    values.insert(key, gtsam.Pose3(gtsam.Rot3(Rotation.random(random_state=rng).as_matrix()), np.array([0.01, -0.02, 0.03])))
+    rotation = gtsam.Rot3(Rotation.random(random_state=rng).as_matrix())
+    values.insert(key, gtsam.Pose3(rotation, np.array([0.01, -0.02, 0.03])))
     calls = {}
     for with_norm in (False, True):
         for name, model in models.items():
@@ -60,7 +61,8 @@ def evaluation_rates(models, rig, rng):
     rates = {}
     for batch in (1, 20, 10_000):
         points, epm_position, epm_axis, moment = scene(rig, batch, rng)
-        calls = {name: (lambda model=model: model(points, epm_position, epm_axis, moment)) for name, model in models.items()}
+        calls = {name: (lambda model=model: model(points, epm_position, epm_axis, moment))
+                 for name, model in models.items()}
         for name, seconds in best_seconds(calls, number=max(1, 2000 // batch)).items():
             rates[(name, batch)] = batch / seconds
     return rates
