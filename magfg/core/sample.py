@@ -29,22 +29,33 @@ class Sample:
 
 @dataclass
 class SampleAccount:
-    """What an estimator did with the samples it was given: used, or dropped by reason."""
+    """What an estimator did with the samples it was given: used, or dropped by reason.
+
+    received = used + Σ dropped. A sample is used when its field configuration (magnetometer
+    reading and EPM poses) is; it is ``degraded`` when its accelerometer reading is not.
+    """
 
     received: int = 0
     used: int = 0
-    dropped: dict = field(default_factory=dict)  # reason -> count of samples not used at all
+    dropped: dict = field(default_factory=dict)  # reason -> count of samples whose field was not used
     degraded: dict = field(default_factory=dict)  # reason -> count of samples used in part
 
-    def record(self, sample):
-        """Count a sample as received and, by its saturation flags, used or dropped."""
+    def record(self, sample, verdict=None):
+        """Count a sample as received and used, or dropped, by ``verdict`` (its ``field`` and
+        ``accel`` reasons, None when usable: ``magfg.estimators.outliers.Verdict``); without
+        one, by the sample's saturation flags alone."""
+        if verdict is None:
+            field_reason = "magnetometer saturated" if sample.mag_saturated else None
+            accel_reason = "accelerometer saturated (field used, gravity not)" if sample.accel_saturated else None
+        else:
+            field_reason, accel_reason = verdict.field, verdict.accel
         self.received += 1
-        if sample.mag_saturated:
-            self.drop("magnetometer saturated")
+        if field_reason is not None:
+            self.drop(field_reason)
             return
         self.used += 1
-        if sample.accel_saturated:
-            self.degrade("accelerometer saturated (field used, gravity not)")
+        if accel_reason is not None:
+            self.degrade(accel_reason)
 
     def drop(self, reason):
         self.dropped[reason] = self.dropped.get(reason, 0) + 1

@@ -1,10 +1,17 @@
-"""Blocks of consecutive samples as arrays, with unusable readings left out and counted."""
+"""Blocks of consecutive samples as arrays, with unusable readings left out and counted.
 
-from dataclasses import dataclass
+Every sample is screened (``magfg.estimators.outliers.SampleScreen``) before it joins a
+block: saturated readings and outliers are left out, each counted under its reason in
+the block's ``dropped`` and in the caller's ``SampleAccount``.
+"""
+
+from dataclasses import dataclass, field
 
 import numpy as np
 
+from magfg.core.rig import load_rig
 from magfg.core.sample import SampleAccount
+from magfg.estimators.outliers import SampleScreen
 
 
 @dataclass
@@ -12,9 +19,11 @@ class Block:
     """The usable content of n consecutive samples.
 
     mag (k, 3) T sensor frame with its EPM states epm_position / epm_axis (k, m, 3) world,
-    for the k ≤ n samples whose magnetometer reading is usable; up_sensor (3,) the mean
+    for the k ≤ n samples whose field configuration is usable; up_sensor (3,) the mean
     unit specific-force direction (sensor frame) over usable accelerometer readings, and
-    accel_count how many there were (0: no gravity measurement). t is the last sample's time.
+    accel_count how many there were (0: no gravity measurement). t is the last sample's time;
+    ``received`` the n samples it was made from, ``dropped`` {reason: count} of those whose
+    field configuration was left out.
     """
 
     t: float
@@ -23,40 +32,65 @@ class Block:
     epm_axis: np.ndarray
     up_sensor: np.ndarray | None
     accel_count: int
+    received: int = 0
+    dropped: dict = field(default_factory=dict)
 
     @property
     def n_configurations(self):
         return len(self.mag)
 
 
-def make_block(samples, account=None):
-    """Build a ``Block`` from samples, counting what is left out in ``account``."""
-    mag_ok = [s for s in samples if not s.mag_saturated]
-    accel_ok = [s.accel for s in samples if not s.accel_saturated]
-    if account is not None:
-        for s in samples:
-            account.record(s)
-    up = None
-    if accel_ok:
-        mean = np.mean(accel_ok, axis=0)
-        up = mean / np.linalg.norm(mean)
-    m = samples[0].epm_position.shape[0]
+def _direction(vector):
+    """``vector`` / |vector|, or None when it has no direction (readings that cancel)."""
+    norm = np.linalg.norm(vector)
+    return vector / norm if norm > 1e-9 else None
+
+
+def make_block(samples, account=None, screen=None):
+    """Build a ``Block`` from samples (in time order), counting what is left out in ``account``.
+
+    ``screen`` (a ``SampleScreen``) carries the jump tests from one block to the next; without
+    one, a fresh screen of the shipped rig judges this block alone.
+    """
+    screen = screen if screen is not None else SampleScreen(load_rig())
+    mag_ok, accel_ok, dropped = [], [], {}
+    for s in samples:
+        verdict = screen.check(s)
+        if account is not None:
+            account.record(s, verdict)
+        if verdict.field is None:
+            mag_ok.append(s)
+        else:
+            dropped[verdict.field] = dropped.get(verdict.field, 0) + 1
+        if verdict.accel is None:
+            accel_ok.append(s.accel)
+    up = _direction(np.sum(accel_ok, axis=0)) if accel_ok else None
+    m = np.shape(samples[0].epm_position)[0]
     return Block(
         t=samples[-1].t,
-        mag=np.array([s.mag for s in mag_ok]).reshape(-1, 3),
-        epm_position=np.array([s.epm_position for s in mag_ok]).reshape(-1, m, 3),
-        epm_axis=np.array([s.epm_axis for s in mag_ok]).reshape(-1, m, 3),
+        mag=np.array([s.mag for s in mag_ok], dtype=float).reshape(-1, 3),
+        epm_position=np.array([s.epm_position for s in mag_ok], dtype=float).reshape(-1, m, 3),
+        epm_axis=np.array([s.epm_axis for s in mag_ok], dtype=float).reshape(-1, m, 3),
         up_sensor=up,
-        accel_count=len(accel_ok),
+        accel_count=len(accel_ok) if up is not None else 0,
+        received=len(samples),
+        dropped=dropped,
     )
 
 
-def blocks_of(recording, block_size, account=None):
-    """Consecutive blocks of ``block_size`` samples of a recording (a partial tail is dropped and counted)."""
+def blocks_of(recording, block_size, account=None, rig=None):
+    """Consecutive blocks of ``block_size`` samples of a recording (a partial tail is dropped and counted).
+
+    One screen of ``rig`` (default: the shipped one) judges the whole recording in order.
+    """
+    if int(block_size) < 1:
+        raise ValueError(f"block must be at least 1 sample, got {block_size}")
+    block_size = int(block_size)
     account = account if account is not None else SampleAccount()
+    screen = SampleScreen(rig or load_rig())
     samples = list(recording.samples())
     full = len(samples) // block_size * block_size
-    blocks = [make_block(samples[i:i + block_size], account) for i in range(0, full, block_size)]
+    blocks = [make_block(samples[i:i + block_size], account, screen) for i in range(0, full, block_size)]
     for _ in samples[full:]:
         account.received += 1
         account.drop("incomplete final block")
@@ -66,15 +100,18 @@ def blocks_of(recording, block_size, account=None):
 def merge_blocks(blocks):
     """Several blocks as one ``Block``: all their configurations, the count-weighted mean up direction."""
     weighted = [b.up_sensor * b.accel_count for b in blocks if b.accel_count]
-    up = None
-    if weighted:
-        total = np.sum(weighted, axis=0)
-        up = total / np.linalg.norm(total)
+    up = _direction(np.sum(weighted, axis=0)) if weighted else None
+    dropped = {}
+    for b in blocks:
+        for reason, n in b.dropped.items():
+            dropped[reason] = dropped.get(reason, 0) + n
     return Block(
         t=blocks[-1].t,
         mag=np.concatenate([b.mag for b in blocks]),
         epm_position=np.concatenate([b.epm_position for b in blocks]),
         epm_axis=np.concatenate([b.epm_axis for b in blocks]),
         up_sensor=up,
-        accel_count=sum(b.accel_count for b in blocks),
+        accel_count=sum(b.accel_count for b in blocks) if up is not None else 0,
+        received=sum(b.received for b in blocks),
+        dropped=dropped,
     )

@@ -17,11 +17,17 @@ import numpy as np
 
 from factors.dipole import summed_field_world
 from factors.lie import hat, se3_retract
-from magfg.core.estimate import Estimate
+from magfg.core.estimate import POOR_FIT, Estimate
 from magfg.core.sample import SampleAccount
+from magfg.estimators.outliers import SampleScreen
+from magfg.estimators.quality import QualityGate, assess_estimate, reduced_chi2
 
 DIVERGENCE_RADIUS = 2.0  # m from the workspace centre: an estimate beyond this has diverged
 MIN_EPM_DISTANCE = 0.01  # m: an estimate this close to an EPM centre has diverged
+# Table I's R allows ~100 µT per field axis, 30 × the sensor noise: a converged block's innovation
+# χ²/dof (by R) is 1e-3 on noise-only data and below 0.3 under the realistic error budget, a pose
+# ≥ 10 mm off gives ≥ 3 (benchmarks/bench_quality.py). Above 2 the block is not explained within R.
+EKF_GATE = QualityGate(max_reduced_chi2=2.0)
 _EYE3, _EYE6 = np.eye(3), np.eye(6)
 _EYE3.flags.writeable = _EYE6.flags.writeable = False
 
@@ -56,6 +62,10 @@ class BatchedEKF:
         self.position = np.broadcast_to(np.zeros(3) if position is None else position, (n_poses, 3)).copy()
         self.covariance = np.broadcast_to(p0, (n_poses, 6, 6)).copy()
         self.diverged = np.zeros(n_poses, dtype=bool)
+        # The last update's fit (see ``_record_fit``), for the quality check of its estimates.
+        self.innovation_chi2 = np.full(n_poses, np.nan)
+        self.innovation_rows = np.zeros(n_poses, dtype=int)
+        self.block_information = np.zeros((n_poses, 6, 6))
         self.up_world = rig.up_world
         # Information weights R⁻¹ of one sample's rows [field norm, field x, y, z] (1/T²) and of the
         # gravity block's rows [padding, up x, y, z]; the padding row carries no information.
@@ -94,7 +104,8 @@ class BatchedEKF:
         field = field_world @ R  # sensor frame, Rᵀ B (rows)
         gradient = (gradient_world.reshape(n_poses, n, 9) @ _congruence(R)).reshape(n_poses, n, 3, 3)  # Rᵀ (dB/dp) R
         Hy, weight = self._rows(R, field, gradient, accel, mag, mag_valid, accel_valid)
-        posterior, step = self._information_step(Hy, weight)
+        posterior, step, information = self._information_step(Hy, weight)
+        self._record_fit(Hy, weight, information)
         new_rotation, new_position = se3_retract(R, self.position, step)
         if frozen:
             new_rotation = np.where(active[:, None, None], new_rotation, self.rotation)
@@ -137,7 +148,20 @@ class BatchedEKF:
         # (P⁻¹ + HᵀR⁻¹H)⁻¹ = P (I + HᵀR⁻¹H P)⁻¹: one 6 × 6 inverse per pose.
         posterior = prior @ np.linalg.inv(_EYE6 + information[..., :6] @ prior)
         posterior = 0.5 * (posterior + posterior.swapaxes(-1, -2))
-        return posterior, (posterior @ information[..., 6:])[..., 0]
+        return posterior, (posterior @ information[..., 6:])[..., 0], information
+
+    def _record_fit(self, Hy, weight, information):
+        """Keep the update's fit: innovation χ², its row count and the block's own information HᵀR⁻¹H.
+
+        The innovation ỹ (the block's misfit at the predicted pose) is normalized by R alone,
+        ỹᵀR⁻¹ỹ: does the predicted pose explain the block within the measurement noise? (By
+        S = H P Hᵀ + R it would also allow the paper's large orientation Qn, ~1.8° per step,
+        i.e. hundreds of µT at mT fields: too loose to tell a pose 30 mm off.)
+        """
+        innovation = Hy[..., 6]
+        self.innovation_chi2 = np.einsum("pr,pr->p", weight[..., 0], innovation * innovation)
+        self.innovation_rows = np.count_nonzero(weight[..., 0], axis=-1)
+        self.block_information = information[..., :6]
 
     def _mark_diverged(self, epm_position):
         """Freeze filters whose position is non-finite, too far out, or at an EPM of the last sample."""
@@ -154,18 +178,33 @@ class PaperEKF:
     """The paper's EKF, online: push samples one at a time, get an estimate per block.
 
     A block is ``block`` consecutive samples (default: the rig's n = 20). Saturated
-    readings inside a block are excluded from the update and counted as dropped.
+    readings and outliers (``magfg.estimators.outliers``) inside a block are excluded from
+    the update (zero weight, the paper's mathematics unchanged) and counted as dropped.
     Starts at T0 = I with the paper's P0 unless told otherwise.
+
+    Every block's estimate is judged (``magfg.estimators.quality``, ``EKF_GATE``): the
+    update's innovation χ² (ỹᵀS⁻¹ỹ over the block's rows), and the information of the block
+    itself (HᵀR⁻¹H) plus what earlier well-fitting blocks gave, carried through the
+    process noise Qn (the filter's own P also holds P0 and every update, right or wrong,
+    so it is no evidence). A block with no usable field reading still yields an estimate,
+    marked ``no_data`` (or ``outlier_rejected``): the filter's pose, carried, not measured.
+    A filter that diverged (frozen) yields ``poor_fit`` estimates.
     """
 
-    def __init__(self, rig, epm_moment, block=None, rotation=None, position=None):
+    def __init__(self, rig, epm_moment, block=None, rotation=None, position=None, gate=None):
         self.block = rig.block if block is None else int(block)
         if self.block < 1:
             raise ValueError(f"block must be at least 1 sample, got {self.block}")
         self.filter = BatchedEKF(rig, 1, epm_moment, rotation, position)
+        self.gate = gate or EKF_GATE
         self.account = SampleAccount()
+        self.screen = SampleScreen(rig)
+        self._process_information = np.linalg.inv(self.filter.process_noise)
+        self._vetted = np.zeros((6, 6))  # information of the well-fitting blocks so far, 1/rad², 1/m²
         self._filled = 0  # samples of the current block already in the buffers
         self._buffers = None  # the block's arrays in BatchedEKF.update's layout, made on the first sample
+        self._dropped = {}  # reason -> samples of the current block whose field was left out
+        self._last_epm = None  # EPM pose of the last usable sample: a finite stand-in for rejected ones
 
     @property
     def diverged(self):
@@ -179,18 +218,44 @@ class PaperEKF:
                     accel_valid=np.empty((1, n), dtype=bool))
 
     def push(self, sample):
-        self.account.record(sample)
+        verdict = self.screen.check(sample)
+        self.account.record(sample, verdict)
         if self._buffers is None:
-            self._buffers = self._new_buffers(len(sample.epm_position))
+            n_epms = len(sample.epm_position)
+            self._buffers = self._new_buffers(n_epms)
+            self._last_epm = (np.full((n_epms, 3), 1e3), np.tile([0.0, 0.0, 1.0], (n_epms, 1)))
         b, k = self._buffers, self._filled
-        b["accel"][0, k], b["mag"][0, k] = sample.accel, sample.mag
-        b["epm_position"][k], b["epm_axis"][k] = sample.epm_position, sample.epm_axis
-        b["mag_valid"][0, k], b["accel_valid"][0, k] = not sample.mag_saturated, not sample.accel_saturated
+        field_ok, accel_ok = verdict.field is None, verdict.accel is None
+        if field_ok:
+            self._last_epm = (sample.epm_position, sample.epm_axis)
+        else:
+            self._dropped[verdict.field] = self._dropped.get(verdict.field, 0) + 1
+        # Left-out readings get zero weight; finite stand-ins keep NaN out of the products.
+        b["accel"][0, k] = sample.accel if accel_ok else 0.0
+        b["mag"][0, k] = sample.mag if field_ok else 0.0
+        b["epm_position"][k], b["epm_axis"][k] = self._last_epm
+        b["mag_valid"][0, k], b["accel_valid"][0, k] = field_ok, accel_ok
         self._filled += 1
         if self._filled < self.block:
             return None
         self._filled = 0
         f = self.filter
         f.update(**b)
+        quality, reason = self._judge(int(np.count_nonzero(b["mag_valid"])))
+        self._dropped = {}
         return Estimate(t=sample.t, rotation=f.rotation[0].copy(), position=f.position[0].copy(),
-                        covariance=f.covariance[0].copy())
+                        covariance=f.covariance[0].copy(), quality=quality, reason=reason)
+
+    def _judge(self, configurations):
+        """(quality, reason) of the update just made; folds a well-fitting block into the vetted information."""
+        f = self.filter
+        # Information after the prediction: (Λ⁻¹ + Qn)⁻¹ = Λ − Λ (Λ + Qn⁻¹)⁻¹ Λ, defined for a singular Λ.
+        vetted = self._vetted
+        predicted = vetted - vetted @ np.linalg.solve(vetted + self._process_information, vetted)
+        information = predicted + f.block_information[0]
+        chi2, rows = float(f.innovation_chi2[0]), int(f.innovation_rows[0])
+        fits = configurations > 0 and np.isfinite(chi2) and reduced_chi2(chi2, rows) <= self.gate.max_reduced_chi2
+        self._vetted = 0.5 * (information + information.T) if fits else predicted
+        if self.diverged:
+            return POOR_FIT, "the filter diverged (left the plausible region) and is frozen"
+        return assess_estimate(chi2, rows, information, configurations, self._dropped, self.gate)

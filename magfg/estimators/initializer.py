@@ -141,7 +141,9 @@ class GlobalInitializer:
     def _orientation(self, position, mag, epm_position, epm_axis, up):
         field_world, _ = summed_field_world(position, epm_position, epm_axis, self.epm_moment)
         k = len(mag)
-        gravity_weight = k * (self.noise.field / self.noise.gravity) ** 2 / np.mean(np.sum(mag**2, axis=-1))
+        # Weigh gravity as k field readings of the window's mean power (at least the noise: an all-zero field).
+        power = max(np.mean(np.sum(mag**2, axis=-1)), self.noise.field**2)
+        gravity_weight = k * (self.noise.field / self.noise.gravity) ** 2 / power
         weights = np.concatenate([np.ones(k), [gravity_weight]])
         return _wahba(np.vstack([mag, up]), np.vstack([field_world, self.rig.up_world]), weights)
 

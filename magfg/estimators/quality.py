@@ -12,7 +12,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from magfg.core.estimate import OK, POOR_FIT, UNOBSERVABLE
+from magfg.core.estimate import NO_DATA, OK, OUTLIER_REJECTED, POOR_FIT, UNOBSERVABLE
 
 
 @dataclass(frozen=True)
@@ -59,3 +59,37 @@ def assess(chi2, rows, information, gate=QualityGate()):
                               f"σ_rotation = {np.degrees(rotation):.3g}° (limits {1e3 * gate.max_position_sigma:g} mm, "
                               f"{np.degrees(gate.max_rotation_sigma):g}°)")
     return OK, ""
+
+
+def data_quality(configurations, dropped):
+    """(quality, reason) of an estimate whose own data kept no field configuration, else None.
+
+    ``dropped`` {reason: count} of the samples left out: ``outlier_rejected`` when outliers
+    were among them, ``no_data`` otherwise (nothing usable: saturated, or no sample).
+    """
+    if configurations:
+        return None
+    if any(reason.startswith("outlier") for reason in dropped):
+        return OUTLIER_REJECTED, "every field reading of this estimate was rejected: " + _listed(dropped)
+    return NO_DATA, "no usable field reading" + (": " + _listed(dropped) if dropped else "")
+
+
+def assess_estimate(chi2, rows, information, configurations, dropped, gate=QualityGate()):
+    """(quality, reason) of an estimate from its own data (``configurations`` usable, ``dropped``
+    {reason: count} left out), its χ² over ``rows`` and its pose ``information``.
+
+    An estimate that fails the gate after outliers were rejected from its data is
+    ``outlier_rejected``: what remained could not support an ok answer.
+    """
+    judged = data_quality(configurations, dropped)
+    if judged is not None:
+        return judged
+    quality, reason = assess(chi2, rows, information, gate)
+    outliers = {r: n for r, n in dropped.items() if r.startswith("outlier")}
+    if quality != OK and outliers:
+        return OUTLIER_REJECTED, f"{reason}, after rejecting " + _listed(outliers)
+    return quality, reason
+
+
+def _listed(counts):
+    return ", ".join(f"{n} {reason}" for reason, n in sorted(counts.items()))

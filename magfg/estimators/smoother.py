@@ -10,6 +10,11 @@ No prior pose is needed: until the first fix, blocks are collected and handed to
 ``GlobalInitializer`` after each block. If tracking is lost (the newest blocks fit far
 worse than sensor noise allows, e.g. after a large unmodelled motion), the smoother
 restarts the search with the most recent blocks.
+
+Every estimate is judged before it is returned (``magfg.estimators.quality``): its own
+block's χ² at the estimate, and the marginal information (inverse covariance) of the key.
+A key whose own block kept no field reading (all saturated or rejected as outliers) is
+carried by the motion prior alone: ``no_data`` or ``outlier_rejected``, never ``ok``.
 """
 
 from dataclasses import dataclass, replace
@@ -22,6 +27,8 @@ from magfg.core.estimate import Estimate
 from magfg.estimators.graph_factors import block_factors
 from magfg.estimators.initializer import GlobalInitializer
 from magfg.estimators.noise import graph_noise
+from magfg.estimators.outliers import SampleScreen
+from magfg.estimators.quality import QualityGate, assess_estimate
 from magfg.core.sample import SampleAccount
 
 
@@ -36,6 +43,7 @@ class SmootherSettings:
     lost_reduced_chi2: float = 1000.0  # a block fitting worse than this is an outlier ...
     lost_after: int = 3  # ... and this many in a row mean the track is lost
     relinearize_threshold: float = 1e-3  # rad / m, iSAM2
+    gate: QualityGate = QualityGate()  # the check of every estimate
 
 
 def motion_noise(noise, dt, scale=1.0):
@@ -63,6 +71,7 @@ class FixedLagLocalizer:
         self.noise = graph_noise(rig)
         self.initializer = initializer or GlobalInitializer(rig, self.epm_moment)
         self.account = SampleAccount()
+        self.screen = SampleScreen(rig)
         self.status = "searching"
         self.last_init = None  # the latest InitResult
         self.fixes = 0  # number of (re)initializations
@@ -85,7 +94,7 @@ class FixedLagLocalizer:
         self._samples.append(sample)
         if len(self._samples) < self.block:
             return None
-        block = make_block(self._samples, self.account)
+        block = make_block(self._samples, self.account, self.screen)
         self._samples = []
         if self.status != "tracking":
             return self._search(block)
@@ -109,7 +118,7 @@ class FixedLagLocalizer:
 
     def _track(self, block):
         estimate = self._add_blocks([block], self._last_pose)
-        if self._newest_reduced_chi2() > self.settings.lost_reduced_chi2:
+        if self._newest_chi2 / max(self._newest_rows, 1) > self.settings.lost_reduced_chi2:
             self._bad_blocks += 1
         else:
             self._bad_blocks = 0
@@ -139,13 +148,27 @@ class FixedLagLocalizer:
             self._last_key, self._last_t = key, block.t
         self._smoother.update(graph, values, stamps)
         self._last_pose = self._smoother.calculateEstimatePose3(self._last_key)
-        covariance = self._smoother.marginalCovariance(self._last_key)
+        covariance = np.asarray(self._smoother.marginalCovariance(self._last_key))
+        self._newest_chi2, self._newest_rows = self._own_chi2()
+        newest = blocks[-1]
+        quality, reason = assess_estimate(self._newest_chi2, self._newest_rows, _information(covariance),
+                                          newest.n_configurations, newest.dropped, self.settings.gate)
         return Estimate(t=self._last_t, rotation=self._last_pose.rotation().matrix(),
-                        position=np.asarray(self._last_pose.translation()), covariance=np.asarray(covariance))
+                        position=np.asarray(self._last_pose.translation()), covariance=covariance,
+                        quality=quality, reason=reason)
 
-    def _newest_reduced_chi2(self):
-        """χ²/rows of the newest block's own factors at its current estimate."""
+    def _own_chi2(self):
+        """(χ², rows) of the newest block's own factors at its current estimate."""
         values = gtsam.Values()
         values.insert(self._last_key, self._last_pose)
         rows = sum(f.dim() for f in self._newest_factors)
-        return 2.0 * sum(f.error(values) for f in self._newest_factors) / max(rows, 1)
+        return 2.0 * sum(f.error(values) for f in self._newest_factors), rows
+
+
+def _information(covariance):
+    """Inverse of a (6, 6) covariance; an unusable one (singular, non-finite) gives zero information."""
+    try:
+        information = np.linalg.inv(covariance)
+    except np.linalg.LinAlgError:
+        return np.zeros((6, 6))
+    return information if np.all(np.isfinite(information)) else np.zeros((6, 6))
