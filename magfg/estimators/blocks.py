@@ -46,36 +46,61 @@ def _direction(vector):
     return vector / norm if norm > 1e-9 else None
 
 
+class BlockBuilder:
+    """Screens samples as they arrive (``add``) and packs them into a ``Block`` (``build``).
+
+    Screening each sample on arrival spreads its cost over the block instead of the
+    sample that completes it. ``account`` (a ``SampleAccount``) counts every sample.
+    """
+
+    def __init__(self, screen, account=None):
+        self.screen, self.account = screen, account
+        self._samples, self._field_ok, self._accel_ok, self._dropped = [], [], [], {}
+
+    def __len__(self):
+        return len(self._samples)
+
+    def add(self, sample):
+        verdict = self.screen.check(sample)
+        if self.account is not None:
+            self.account.record(sample, verdict)
+        self._samples.append(sample)
+        if verdict.field is None:
+            self._field_ok.append(sample)
+        else:
+            self._dropped[verdict.field] = self._dropped.get(verdict.field, 0) + 1
+        if verdict.accel is None:
+            self._accel_ok.append(sample.accel)
+
+    def build(self):
+        """The ``Block`` of the samples added since the last build (at least one)."""
+        samples, mag_ok, accel_ok = self._samples, self._field_ok, self._accel_ok
+        up = _direction(np.sum(accel_ok, axis=0)) if accel_ok else None
+        m = np.shape(samples[0].epm_position)[0]
+        block = Block(
+            t=samples[-1].t,
+            mag=np.array([s.mag for s in mag_ok], dtype=float).reshape(-1, 3),
+            epm_position=np.array([s.epm_position for s in mag_ok], dtype=float).reshape(-1, m, 3),
+            epm_axis=np.array([s.epm_axis for s in mag_ok], dtype=float).reshape(-1, m, 3),
+            up_sensor=up,
+            accel_count=len(accel_ok) if up is not None else 0,
+            received=len(samples),
+            dropped=self._dropped,
+        )
+        self._samples, self._field_ok, self._accel_ok, self._dropped = [], [], [], {}
+        return block
+
+
 def make_block(samples, account=None, screen=None):
     """Build a ``Block`` from samples (in time order), counting what is left out in ``account``.
 
     ``screen`` (a ``SampleScreen``) carries the jump tests from one block to the next; without
     one, a fresh screen of the shipped rig judges this block alone.
     """
-    screen = screen if screen is not None else SampleScreen(load_rig())
-    mag_ok, accel_ok, dropped = [], [], {}
+    builder = BlockBuilder(screen if screen is not None else SampleScreen(load_rig()), account)
     for s in samples:
-        verdict = screen.check(s)
-        if account is not None:
-            account.record(s, verdict)
-        if verdict.field is None:
-            mag_ok.append(s)
-        else:
-            dropped[verdict.field] = dropped.get(verdict.field, 0) + 1
-        if verdict.accel is None:
-            accel_ok.append(s.accel)
-    up = _direction(np.sum(accel_ok, axis=0)) if accel_ok else None
-    m = np.shape(samples[0].epm_position)[0]
-    return Block(
-        t=samples[-1].t,
-        mag=np.array([s.mag for s in mag_ok], dtype=float).reshape(-1, 3),
-        epm_position=np.array([s.epm_position for s in mag_ok], dtype=float).reshape(-1, m, 3),
-        epm_axis=np.array([s.epm_axis for s in mag_ok], dtype=float).reshape(-1, m, 3),
-        up_sensor=up,
-        accel_count=len(accel_ok) if up is not None else 0,
-        received=len(samples),
-        dropped=dropped,
-    )
+        builder.add(s)
+    return builder.build()
 
 
 def blocks_of(recording, block_size, account=None, rig=None):

@@ -20,6 +20,7 @@ next. A genuine step (e.g. a re-registered arm) is accepted again once ``REANCHO
 consecutive samples agree with one another: they become the new reference.
 """
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -82,7 +83,10 @@ class _JumpTest:
 
 
 class SampleScreen:
-    """Screens the samples of one stream in time order (``check``); keeps the jump references."""
+    """Screens the samples of one stream in time order (``check``); keeps the jump references.
+
+    A few 3-vectors per sample: plain floats (``math``) cost a fraction of numpy's per-call overhead.
+    """
 
     def __init__(self, rig):
         self.rig = rig
@@ -97,33 +101,35 @@ class SampleScreen:
         self._field = _JumpTest(self._field_jump)
 
     def _epm_jump(self, pose, reference, dt):
-        position, axis = pose
-        moved = np.linalg.norm(position - reference[0], axis=-1).max()
-        turned = np.arccos(np.clip(np.einsum("mi,mi->m", axis, reference[1]), -1.0, 1.0)).max()
+        moved = max(map(math.dist, pose[0], reference[0]))
+        cosine = min(sum(a * b for a, b in zip(u, v)) for u, v in zip(pose[1], reference[1]))
+        turned = math.acos(max(-1.0, min(1.0, cosine)))
         return moved > EPM_POSITION_FLOOR + self.speed * dt or turned > EPM_AXIS_FLOOR + self.angular_speed * dt
 
     def _field_jump(self, field, reference, dt):
-        limit = max(self.field_floor, FIELD_JUMP_RATE * dt * np.linalg.norm(reference))
-        return np.linalg.norm(field - reference) > limit
+        limit = max(self.field_floor, FIELD_JUMP_RATE * dt * math.hypot(*reference))
+        return math.dist(field, reference) > limit
 
     def check(self, sample):
         """The ``Verdict`` on ``sample`` (a ``magfg.core.sample.Sample``); saturation flags are judged too."""
         return Verdict(field=self._field_reason(sample), accel=self._accel_reason(sample))
 
     def _field_reason(self, s):
-        epm_position, epm_axis, mag = np.asarray(s.epm_position), np.asarray(s.epm_axis), np.asarray(s.mag)
-        if not (np.all(np.isfinite(mag)) and np.all(np.isfinite(epm_position)) and np.all(np.isfinite(epm_axis))):
+        mag = np.asarray(s.mag, dtype=float).tolist()
+        position = np.asarray(s.epm_position, dtype=float).tolist()
+        axis = np.asarray(s.epm_axis, dtype=float).tolist()
+        if not (_finite(mag) and all(map(_finite, position)) and all(map(_finite, axis))):
             return NON_FINITE
-        if np.any(np.abs(epm_position).max(axis=-1) < self.half_side):
+        if any(max(map(abs, p)) < self.half_side for p in position):
             return EPM_IN_WORKSPACE
-        if np.any(np.abs(np.linalg.norm(epm_axis, axis=-1) - 1.0) > AXIS_TOLERANCE):
+        if any(abs(math.hypot(*a) - 1.0) > AXIS_TOLERANCE for a in axis):
             return EPM_AXIS_NOT_UNIT
-        if self._epm.check(s.t, (epm_position, epm_axis)):
+        if self._epm.check(s.t, (position, axis)):
             return EPM_JUMP
-        self._epm.accept(s.t, (epm_position, epm_axis))
+        self._epm.accept(s.t, (position, axis))
         if s.mag_saturated:
             return "magnetometer saturated"
-        if np.abs(mag).max() > self.field_limit:
+        if max(map(abs, mag)) > self.field_limit:
             return FIELD_BEYOND_RANGE
         if self._field.check(s.t, mag):
             return FIELD_JUMP
@@ -131,11 +137,15 @@ class SampleScreen:
         return None
 
     def _accel_reason(self, s):
-        accel = np.asarray(s.accel)
-        if not np.all(np.isfinite(accel)):
+        accel = np.asarray(s.accel, dtype=float).tolist()
+        if not _finite(accel):
             return NON_FINITE
         if s.accel_saturated:
             return "accelerometer saturated (field used, gravity not)"
-        if abs(np.linalg.norm(accel) - self.gravity) > ACCEL_TOLERANCE * self.gravity:
+        if abs(math.hypot(*accel) - self.gravity) > ACCEL_TOLERANCE * self.gravity:
             return ACCEL_NOT_GRAVITY
         return None
+
+
+def _finite(values):
+    return all(map(math.isfinite, values))

@@ -22,7 +22,7 @@ from dataclasses import dataclass, replace
 import gtsam
 import numpy as np
 
-from magfg.estimators.blocks import make_block
+from magfg.estimators.blocks import BlockBuilder
 from magfg.core.estimate import Estimate
 from magfg.estimators.graph_factors import block_factors
 from magfg.estimators.initializer import GlobalInitializer
@@ -72,10 +72,10 @@ class FixedLagLocalizer:
         self.initializer = initializer or GlobalInitializer(rig, self.epm_moment)
         self.account = SampleAccount()
         self.screen = SampleScreen(rig)
+        self._builder = BlockBuilder(self.screen, self.account)
         self.status = "searching"
         self.last_init = None  # the latest InitResult
         self.fixes = 0  # number of (re)initializations
-        self._samples = []
         self._pending = []  # blocks waiting for a fix
         self._reset_graph()
 
@@ -91,11 +91,10 @@ class FixedLagLocalizer:
         self._newest_factors = []
 
     def push(self, sample):
-        self._samples.append(sample)
-        if len(self._samples) < self.block:
+        self._builder.add(sample)
+        if len(self._builder) < self.block:
             return None
-        block = make_block(self._samples, self.account, self.screen)
-        self._samples = []
+        block = self._builder.build()
         if self.status != "tracking":
             return self._search(block)
         return self._track(block)
