@@ -22,9 +22,11 @@ def test_simulate_info_localize_round_trip(tmp_path, capsys):
     assert "200 samples" in info and "3 EPM(s)" in info and "truth present" in info
     for method in ("smoother", "batch", "ekf"):
         csv_path = tmp_path / f"{method}.csv"
-        assert main(["localize", str(recording_path), "--method", method, "--out", str(csv_path), "--quiet"]) == 0
+        # The paper's EKF from T0 = I has not converged after 4 s here: every estimate is poor_fit, exit 1.
+        expected = 1 if method == "ekf" else 0
+        assert main(["localize", str(recording_path), "--method", method, "--out", str(csv_path), "--quiet"]) == expected
         out = capsys.readouterr().out
-        assert "final position error" in out
+        assert ("final position error" in out) == (method != "ekf")
         with open(csv_path) as f:
             header = next(csv.reader(f))
         assert header[:8] == CSV_HEADER

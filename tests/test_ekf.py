@@ -101,3 +101,37 @@ def test_block_size_sets_the_update_rate(rig):
         np.testing.assert_allclose([e.t for e in estimates], recording.t[block - 1::block][: len(estimates)])
     with pytest.raises(ValueError, match="block"):
         PaperEKF(rig, recording.epm_moment, block=0)
+
+
+def test_innovation_chi2_is_the_blocks_misfit_at_the_predicted_pose(rig):
+    """ỹᵀR⁻¹ỹ against h evaluated independently with factors' models at the filter's pose."""
+    recording = simulate(SimulationSpec(seconds=1.2, seed=7))
+    n = rig.block
+    ekf = BatchedEKF(rig, 1, recording.epm_moment)
+    for k in range(3):
+        R, p = ekf.rotation[0].copy(), ekf.position[0].copy()
+        block = slice(k * n, (k + 1) * n)
+        accel, mag = recording.accel[block], recording.mag[block]
+        ekf.update(accel[None], mag[None], recording.epm_position[block], recording.epm_axis[block])
+        norm, _ = field_norm(R, p, recording.epm_position[block], recording.epm_axis[block], recording.epm_moment)
+        field, _ = field_in_sensor(R, p, recording.epm_position[block], recording.epm_axis[block], recording.epm_moment)
+        up, _ = gravity_direction(R, rig.up_world)
+        g = accel.mean(axis=0)
+        chi2 = (np.sum((np.linalg.norm(mag, axis=1) - norm) ** 2) / rig.ekf.r_field_norm
+                + np.sum((mag - field) ** 2 / rig.ekf.r_field) + np.sum((g / np.linalg.norm(g) - up) ** 2) / rig.ekf.r_gravity)
+        np.testing.assert_allclose(ekf.innovation_chi2[0], chi2, rtol=1e-9)
+        assert ekf.innovation_rows[0] == 4 * n + 3
+
+
+def test_the_quality_check_leaves_the_papers_filter_unchanged(rig):
+    """PaperEKF's poses and covariances are BatchedEKF's, block for block, on clean data."""
+    recording = simulate(SimulationSpec(seconds=4, seed=2))
+    _, estimates = run(rig, recording)
+    ekf = BatchedEKF(rig, 1, recording.epm_moment)
+    n = rig.block
+    for k, estimate in enumerate(estimates):
+        block = slice(k * n, (k + 1) * n)
+        ekf.update(recording.accel[block][None], recording.mag[block][None], recording.epm_position[block],
+                   recording.epm_axis[block])
+        np.testing.assert_array_equal(estimate.position, ekf.position[0])
+        np.testing.assert_array_equal(estimate.covariance, ekf.covariance[0])

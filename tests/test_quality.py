@@ -206,3 +206,18 @@ def test_an_all_zero_accelerometer_block_is_left_out_not_a_traceback(rig, clean,
     assert account.degraded == {outliers.ACCEL_NOT_GRAVITY: 20}
     assert account.used == recording.n_samples
     assert position_errors(recording, estimates).max() < 1e-3
+
+
+@pytest.mark.parametrize("method", ESTIMATORS)
+def test_the_gate_alone_flags_a_wild_reading_the_screen_let_through(rig, clean, method):
+    """Defence in depth: with the screen switched off, the 0.9 T reading reaches the factors;
+    every estimate it pulls off is marked, none is a confident wrong answer."""
+    mag = clean.mag.copy()
+    mag[300] = [0.9, 0.0, 0.0]
+    recording = replace(clean, mag=mag)
+    estimator = ESTIMATORS[method](rig, recording.epm_moment)
+    estimator.screen.check = lambda sample: outliers.Verdict()
+    estimates = [e for s in recording.samples() if (e := estimator.push(s)) is not None]
+    hit = [e for e in estimates if e.t == recording.t[319]]
+    assert hit and not hit[0].ok
+    assert_no_confident_wrong_answer(recording, estimates)
