@@ -25,8 +25,9 @@ from magfg.estimators.quality import QualityGate, assess_estimate, reduced_chi2
 DIVERGENCE_RADIUS = 2.0  # m from the workspace centre: an estimate beyond this has diverged
 MIN_EPM_DISTANCE = 0.01  # m: an estimate this close to an EPM centre has diverged
 # Table I's R allows ~100 µT per field axis, 30 × the sensor noise: a converged block's innovation
-# χ²/dof (by R) is 1e-3 on noise-only data and below 0.3 under the realistic error budget, a pose
-# ≥ 10 mm off gives ≥ 3 (benchmarks/bench_quality.py). Above 2 the block is not explained within R.
+# χ²/dof (by R) is ~1e-3 on noise-only data and below 0.3 under the realistic error budget; a pose
+# ≥ 10 mm off gives ≥ 3 (benchmarks/bench_quality.py). Above 2 (residuals ≈ 140 µT RMS, as the
+# factor graph's 1000 at 3.9 µT) the block is not explained within R.
 EKF_GATE = QualityGate(max_reduced_chi2=2.0)
 _EYE3, _EYE6 = np.eye(3), np.eye(6)
 _EYE3.flags.writeable = _EYE6.flags.writeable = False
@@ -183,7 +184,8 @@ class PaperEKF:
     Starts at T0 = I with the paper's P0 unless told otherwise.
 
     Every block's estimate is judged (``magfg.estimators.quality``, ``EKF_GATE``): the
-    update's innovation χ² (ỹᵀS⁻¹ỹ over the block's rows), and the information of the block
+    update's innovation χ² (ỹᵀR⁻¹ỹ over the block's rows, see ``BatchedEKF._record_fit``;
+    early estimates from T0 = I fail it, rightly), and the information of the block
     itself (HᵀR⁻¹H) plus what earlier well-fitting blocks gave, carried through the
     process noise Qn (the filter's own P also holds P0 and every update, right or wrong,
     so it is no evidence). A block with no usable field reading still yields an estimate,

@@ -43,7 +43,10 @@ class SmootherSettings:
     lost_reduced_chi2: float = 1000.0  # a block fitting worse than this is an outlier ...
     lost_after: int = 3  # ... and this many in a row mean the track is lost
     relinearize_threshold: float = 1e-3  # rad / m, iSAM2
-    gate: QualityGate = QualityGate()  # the check of every estimate
+    # The check of every estimate. Under the realistic error budget a block's χ²/dof is 4.5 median,
+    # 108 at p99 (residuals are rig errors the noise model leaves out); the two estimates > 15 mm off in
+    # 6,000 had 77 and 155 (benchmarks/bench_quality.py). Above 150, 0.5 % of accurate estimates fail.
+    gate: QualityGate = QualityGate(max_reduced_chi2=150.0)
 
 
 def motion_noise(noise, dt, scale=1.0):
