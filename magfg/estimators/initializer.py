@@ -32,6 +32,7 @@ CANDIDATE_MARGIN = 0.02  # m searched beyond each workspace face
 # Two configurations make the pose observable (the paper's bound), but the position search
 # fits three unknowns to the field norms, so it needs at least three.
 MIN_CONFIGURATIONS = 3
+MAX_REFINE_EVALUATIONS = 100  # residual evaluations of one candidate's position refinement
 MIN_CONFIGURATION_SPREAD = 1e-4  # m or rad: configurations closer than this count as one
 
 
@@ -136,7 +137,10 @@ class GlobalInitializer:
         def jacobian(p):
             return field_norm(identity, p, epm_position, epm_axis, self.epm_moment)[1][:, 0, 3:] / self.noise.field
 
-        return [least_squares(residual, p0, jac=jacobian, method="lm").x for p0 in chosen]
+        # From a good candidate LM converges in a few steps; the cap stops it chasing a field no
+        # position explains (e.g. all zero: the optimum is at infinity) for hundreds of evaluations.
+        return [least_squares(residual, p0, jac=jacobian, method="lm", max_nfev=MAX_REFINE_EVALUATIONS).x
+                for p0 in chosen]
 
     def _orientation(self, position, mag, epm_position, epm_axis, up):
         field_world, _ = summed_field_world(position, epm_position, epm_axis, self.epm_moment)
