@@ -10,6 +10,11 @@ No prior pose is needed: until the first fix, blocks are collected and handed to
 ``GlobalInitializer`` after each block. If tracking is lost (the newest blocks fit far
 worse than sensor noise allows, e.g. after a large unmodelled motion), the smoother
 restarts the search with the most recent blocks.
+
+Every estimate is judged before it is returned (``magfg.estimators.quality``): its own
+block's χ² at the estimate, and the marginal information (inverse covariance) of the key.
+A key whose own block kept no field reading (all saturated or rejected as outliers) is
+carried by the motion prior alone: ``no_data`` or ``outlier_rejected``, never ``ok``.
 """
 
 from dataclasses import dataclass, replace
@@ -17,11 +22,13 @@ from dataclasses import dataclass, replace
 import gtsam
 import numpy as np
 
-from magfg.estimators.blocks import make_block
+from magfg.estimators.blocks import BlockBuilder
 from magfg.core.estimate import Estimate
 from magfg.estimators.graph_factors import block_factors
 from magfg.estimators.initializer import GlobalInitializer
 from magfg.estimators.noise import graph_noise
+from magfg.estimators.outliers import SampleScreen
+from magfg.estimators.quality import QualityGate, assess_estimate
 from magfg.core.sample import SampleAccount
 
 
@@ -36,6 +43,10 @@ class SmootherSettings:
     lost_reduced_chi2: float = 1000.0  # a block fitting worse than this is an outlier ...
     lost_after: int = 3  # ... and this many in a row mean the track is lost
     relinearize_threshold: float = 1e-3  # rad / m, iSAM2
+    # The check of every estimate. Under the realistic error budget a block's χ²/dof is 4.5 median,
+    # 108 at p99 (residuals are rig errors the noise model leaves out); the two estimates > 15 mm off in
+    # 6,000 had 77 and 155 (benchmarks/bench_quality.py). Above 150, 0.5 % of accurate estimates fail.
+    gate: QualityGate = QualityGate(max_reduced_chi2=150.0)
 
 
 def motion_noise(noise, dt, scale=1.0):
@@ -63,10 +74,11 @@ class FixedLagLocalizer:
         self.noise = graph_noise(rig)
         self.initializer = initializer or GlobalInitializer(rig, self.epm_moment)
         self.account = SampleAccount()
+        self.screen = SampleScreen(rig)
+        self._builder = BlockBuilder(self.screen, self.account)
         self.status = "searching"
         self.last_init = None  # the latest InitResult
         self.fixes = 0  # number of (re)initializations
-        self._samples = []
         self._pending = []  # blocks waiting for a fix
         self._reset_graph()
 
@@ -82,11 +94,10 @@ class FixedLagLocalizer:
         self._newest_factors = []
 
     def push(self, sample):
-        self._samples.append(sample)
-        if len(self._samples) < self.block:
+        self._builder.add(sample)
+        if len(self._builder) < self.block:
             return None
-        block = make_block(self._samples, self.account)
-        self._samples = []
+        block = self._builder.build()
         if self.status != "tracking":
             return self._search(block)
         return self._track(block)
@@ -109,7 +120,7 @@ class FixedLagLocalizer:
 
     def _track(self, block):
         estimate = self._add_blocks([block], self._last_pose)
-        if self._newest_reduced_chi2() > self.settings.lost_reduced_chi2:
+        if self._newest_chi2 / max(self._newest_rows, 1) > self.settings.lost_reduced_chi2:
             self._bad_blocks += 1
         else:
             self._bad_blocks = 0
@@ -139,13 +150,27 @@ class FixedLagLocalizer:
             self._last_key, self._last_t = key, block.t
         self._smoother.update(graph, values, stamps)
         self._last_pose = self._smoother.calculateEstimatePose3(self._last_key)
-        covariance = self._smoother.marginalCovariance(self._last_key)
+        covariance = np.asarray(self._smoother.marginalCovariance(self._last_key))
+        self._newest_chi2, self._newest_rows = self._own_chi2()
+        newest = blocks[-1]
+        quality, reason = assess_estimate(self._newest_chi2, self._newest_rows, _information(covariance),
+                                          newest.n_configurations, newest.dropped, self.settings.gate)
         return Estimate(t=self._last_t, rotation=self._last_pose.rotation().matrix(),
-                        position=np.asarray(self._last_pose.translation()), covariance=np.asarray(covariance))
+                        position=np.asarray(self._last_pose.translation()), covariance=covariance,
+                        quality=quality, reason=reason)
 
-    def _newest_reduced_chi2(self):
-        """χ²/rows of the newest block's own factors at its current estimate."""
+    def _own_chi2(self):
+        """(χ², rows) of the newest block's own factors at its current estimate."""
         values = gtsam.Values()
         values.insert(self._last_key, self._last_pose)
         rows = sum(f.dim() for f in self._newest_factors)
-        return 2.0 * sum(f.error(values) for f in self._newest_factors) / max(rows, 1)
+        return 2.0 * sum(f.error(values) for f in self._newest_factors), rows
+
+
+def _information(covariance):
+    """Inverse of a (6, 6) covariance; an unusable one (singular, non-finite) gives zero information."""
+    try:
+        information = np.linalg.inv(covariance)
+    except np.linalg.LinAlgError:
+        return np.zeros((6, 6))
+    return information if np.all(np.isfinite(information)) else np.zeros((6, 6))
