@@ -1,10 +1,20 @@
 """Offline refinement: every block of a recording in one Levenberg–Marquardt solve.
 
-The pose chain is the smoother's (one key per block, random-walk between factors). A
-recording declared static is the chain's limit of zero process noise: every block's
-factors on one pose, the exact maximum-likelihood solution for a sensor that did not move. The chain starts from a global fix on the first blocks (no prior),
-found by ``GlobalInitializer`` on the first block, then on a growing window (at most
-``init_window`` seconds of the latest blocks) until it succeeds.
+``static=True`` puts every block's factors on one pose: the exact maximum-likelihood pose
+of a sensor that did not move. Otherwise one pose per block, joined by random-walk between
+factors, found in five steps:
+
+1. Fix: ``GlobalInitializer`` on the first block, then on a growing window (at most
+   ``init_window`` s of the latest blocks) until it succeeds (no prior).
+2. Track: consecutive windows of ``track_window`` s, each solved as one pose from its
+   neighbour's, forward and backward from the fix — a start that follows a moving sensor.
+3. Blocks alone: each block's own pose from its window's, all blocks at once (numpy).
+4. Motion density from the data (``motion_density``): how far the single-block poses spread
+   and how that spread grows with the time between them.
+5. The chain: LM over all blocks with that density, from the single-block poses.
+
+Every estimate is then checked by ``magfg.estimators.quality.assess``: a chain pose on its
+own factors' χ² and its marginal information; the static pose on the whole solve.
 """
 
 from dataclasses import dataclass
@@ -12,38 +22,166 @@ from dataclasses import dataclass
 import gtsam
 import numpy as np
 
-from magfg.estimators.blocks import blocks_of
+from factors.lie import se3_retract, so3_log
 from magfg.core.estimate import Estimate
-from magfg.estimators.graph_factors import block_factors
+from magfg.core.sample import SampleAccount
+from magfg.estimators.blocks import blocks_of
 from magfg.estimators.initializer import GlobalInitializer
 from magfg.estimators.noise import graph_noise
-from magfg.core.sample import SampleAccount
-from magfg.estimators.smoother import motion_noise
-from magfg.estimators.solve import levenberg_marquardt
+from magfg.estimators.quality import QualityGate, assess
+from magfg.estimators.solve import StackedBlocks, levenberg_marquardt, pose_arrays
+
+# The single-block poses' errors from unmodelled rig errors follow the EPM configuration,
+# which changes over about a second; the variogram is fitted beyond that, up to this span.
+VARIOGRAM_LAGS = (2.0, 20.0)  # s
+_HALF_NORMAL_MEDIAN = 0.4549  # median of χ²(1): median(d²) = 0.4549 σ² for Gaussian d
+
 
 @dataclass
 class BatchResult:
-    estimates: list  # Estimate per block, smoothed over the whole recording
+    estimates: list  # Estimate per block, smoothed over the whole recording, each with its quality
     account: SampleAccount
     init: object  # the InitResult of the fix
     init_blocks: int  # blocks the fix needed
-    iterations: int
+    iterations: int  # LM iterations of the final solve
     final_error: float  # 0.5 Σ whitened residual²
+    motion_sigmas: np.ndarray | None = None  # chain: random-walk σ [rad, m] per √s (None if static)
 
 
-def batch_refine(recording, rig, block=None, static=False, stacked=True, with_norm=False, robust=None,
-                 init_window=4.0, covariances=True, process_noise_scale=1.0, initializer=None):
-    """Smoothed pose and covariance for every block of ``recording``.
+@dataclass(frozen=True)
+class MotionDensity:
+    """Random-walk densities of the chain: rotation (rad/√s) and position (m/√s), isotropic."""
+
+    rotation: float
+    position: float
+
+    def noise(self, dt):
+        """Between-factor noise over dt seconds, [ω, v] order."""
+        return gtsam.noiseModel.Diagonal.Sigmas(np.sqrt(max(dt, 1e-6)) * np.repeat([self.rotation, self.position], 3))
+
+
+def _local_lm(stack, rotation, position, blocks, owner, iterations=20, tolerance=1e-10):
+    """Poses (P, 3, 3), (P, 3) each fitted to its own blocks (indices ``blocks`` with pose
+    ``owner``), all at once: LM with Marquardt damping per pose. Returns the poses, their χ²
+    (P,) and information (P, 6, 6)."""
+    count = len(rotation)
+
+    def evaluate(R, p):
+        chi2, H, g = stack.normal_equations(R[owner], p[owner], blocks)
+        sums = [np.zeros((count,) + x.shape[1:]) for x in (chi2, H, g)]
+        for total, x in zip(sums, (chi2, H, g)):
+            np.add.at(total, owner, x)
+        return sums
+
+    chi2, H, g = evaluate(rotation, position)
+    lam = np.full(count, 1e-4)
+    for _ in range(iterations):
+        diagonal = np.einsum("pii->pi", H)
+        damped = H + (lam[:, None] * diagonal + 1e-12 * diagonal.max(axis=1, keepdims=True) + 1e-300)[..., None] * np.eye(6)
+        step = -np.linalg.solve(damped, g[..., None])[..., 0]
+        R2, p2 = se3_retract(rotation, position, step)
+        chi2_2, H2, g2 = evaluate(R2, p2)
+        better = chi2_2 <= chi2
+        decrease = np.where(better, chi2 - chi2_2, 0.0)
+        rotation, position = np.where(better[:, None, None], R2, rotation), np.where(better[:, None], p2, position)
+        chi2, H, g = np.where(better, chi2_2, chi2), np.where(better[:, None, None], H2, H), np.where(better[:, None], g2, g)
+        lam = np.where(better, lam / 10.0, lam * 10.0)
+        if np.all(better & (decrease <= tolerance * np.maximum(chi2, 1.0))):
+            break
+    return rotation, position, chi2, H
+
+
+def _track(stack, count, fix_blocks, fix_rotation, fix_position, window):
+    """Start poses (B, 3, 3), (B, 3): the fix on its blocks, then windows of ``window`` blocks
+    solved one after another outward from it, each from its neighbour's pose."""
+    rotation, position = np.empty((count, 3, 3)), np.empty((count, 3))
+    first, last = fix_blocks
+    rotation[first:last], position[first:last] = fix_rotation, fix_position
+    spans = [(a, min(a + window, count), a - 1) for a in range(last, count, window)]
+    spans += [(max(0, b - window), b, b) for b in range(first, 0, -window)]
+    for lo, hi, neighbour in spans:
+        blocks = np.arange(lo, hi)
+        R, p, _, _ = _local_lm(stack, rotation[neighbour][None], position[neighbour][None], blocks,
+                               np.zeros(len(blocks), dtype=int), iterations=3)
+        rotation[lo:hi], position[lo:hi] = R[0], p[0]
+    return rotation, position
+
+
+def _variogram_fit(increments, dt, lags):
+    """(intercept, slope) of the robust variance of lag-k increments (per axis) against k·dt."""
+    variances = np.array([np.median(increments(k) ** 2) / _HALF_NORMAL_MEDIAN for k in lags])
+    slope, intercept = np.polyfit(lags * dt, variances, 1)
+    return max(intercept, 0.0), slope
+
+
+def motion_density(rotation, position, information, t):
+    """Random-walk densities that fit the single-block poses (B, 3, 3), (B, 3) with their own
+    information (B, 6, 6) at block times t (B,).
+
+    For a random walk q seen through estimates of scatter σ², the variance of lag-τ
+    differences is 2σ² + q·τ (a variogram); a steady drift adds to the slope. Fitted beyond
+    the correlation time of the rig errors (``VARIOGRAM_LAGS``), the intercept gives the
+    estimates' actual scatter σ², which unmodelled rig errors make far larger than the
+    information claims, and the slope gives q; a slope the data cannot tell from zero is
+    held at the scatter over the whole recording (σ² per duration). The chain then uses
+    q × claimed / actual scatter, so that the block factors (whose information is kept as
+    the noise model states it) and the motion weigh each other as the data show.
+    """
+    count = len(t)
+    dt = float(np.median(np.diff(t))) if count > 1 else 1.0
+    duration = max(t[-1] - t[0], dt)
+    lo, hi = (int(round(x / dt)) for x in VARIOGRAM_LAGS)
+    hi = min(hi, (count - 1) // 3)
+    lo = min(lo, max(hi - 1, 1))
+    lags = np.arange(max(lo, 1), max(hi, lo + 1, 2) + 1)
+    lags = lags[lags < count]
+    usable = np.all(np.isfinite(information), axis=(1, 2)) & (np.linalg.eigvalsh(information)[:, 0] > 0)
+    claimed = np.full((count, 6), np.inf)
+    claimed[usable] = np.einsum("bii->bi", np.linalg.inv(information[usable]))
+    densities = []
+    increments = {
+        "rotation": lambda k: so3_log(np.einsum("bji,bjk->bik", rotation[:-k], rotation[k:])),
+        "position": lambda k: position[k:] - position[:-k],
+    }
+    for axes, name in ((slice(0, 3), "rotation"), (slice(3, 6), "position")):
+        claimed_variance = float(np.median(claimed[usable, axes])) if usable.any() else np.inf
+        if len(lags) < 2 or not np.isfinite(claimed_variance):
+            densities.append(np.inf)  # too short to tell: the blocks decide alone
+            continue
+        intercept, slope = _variogram_fit(increments[name], dt, lags)
+        scatter = max(intercept / 2.0, claimed_variance)
+        q = max(slope, scatter / duration)
+        densities.append(np.sqrt(q * claimed_variance / scatter))
+    return MotionDensity(*densities)
+
+
+def _chain(stack, keys, blocks, rotation, position, density):
+    """LM over the pose chain from per-block poses; returns the SolveResult."""
+    between = gtsam.NonlinearFactorGraph()
+    values = gtsam.Values()
+    for i, key in enumerate(keys):
+        values.insert(key, gtsam.Pose3(gtsam.Rot3(rotation[i]), position[i]))
+        if i:
+            between.add(gtsam.BetweenFactorPose3(keys[i - 1], key, gtsam.Pose3(),
+                                                 density.noise(blocks[i].t - blocks[i - 1].t)))
+    stack.extra = between
+    return levenberg_marquardt(stack, values)
+
+
+def batch_refine(recording, rig, block=None, static=False, init_window=4.0, track_window=4.0, covariances=True,
+                 initializer=None, gate=QualityGate()):
+    """Smoothed pose, covariance and quality for every block of ``recording``.
 
     Raises ValueError naming the reason when no fix can be found in the whole recording.
     """
     block = rig.block if block is None else int(block)
+    if block < 1:
+        raise ValueError(f"block must be at least 1 sample, got {block}")
     account = SampleAccount()
     blocks = blocks_of(recording, block, account)
     if not blocks:
         raise ValueError(f"the recording has {recording.n_samples} samples, fewer than one block of {block}")
     initializer = initializer or GlobalInitializer(rig, recording.epm_moment)
-    noise = graph_noise(rig)
     window = max(1, int(round(init_window * rig.rate / block)))  # blocks, as the smoother's search
     for count in range(1, len(blocks) + 1):
         init = initializer.solve(blocks[max(0, count - window):count])
@@ -51,30 +189,37 @@ def batch_refine(recording, rig, block=None, static=False, stacked=True, with_no
             break
     if not init.ok:
         raise ValueError(f"no pose fix anywhere in the recording: {init.reason}")
-    fix = gtsam.Pose3(gtsam.Rot3(init.rotation), init.position)
-    graph = gtsam.NonlinearFactorGraph()
-    values = gtsam.Values()
     keys = [gtsam.symbol("x", 0 if static else i) for i in range(len(blocks))]
-    for i, (key, b) in enumerate(zip(keys, blocks)):
-        for factor in block_factors(key, b, recording.epm_moment, noise, rig.up_world, stacked, with_norm, robust):
-            graph.add(factor)
-        if static:
-            continue
-        if i:
-            graph.add(gtsam.BetweenFactorPose3(keys[i - 1], key, gtsam.Pose3(),
-                                               motion_noise(noise, b.t - blocks[i - 1].t, process_noise_scale)))
-        values.insert(key, fix)
+    stack = StackedBlocks(blocks, keys, recording.epm_moment, graph_noise(rig), rig.up_world)
+    density = None
     if static:
-        values.insert(keys[0], fix)
-    solved = levenberg_marquardt(graph, values)
-    result = solved.values
-    marginals = gtsam.Marginals(solved.linearized, result) if covariances else None
-    estimates = []
-    covariance = {}
-    for key, b in zip(keys, blocks):
-        pose = result.atPose3(key)
-        if covariances and key not in covariance:
-            covariance[key] = marginals.marginalCovariance(key)
-        estimates.append(Estimate(t=b.t, rotation=pose.rotation().matrix(), position=np.asarray(pose.translation()),
-                                  covariance=covariance.get(key)))
-    return BatchResult(estimates, account, init, count, solved.iterations, solved.error)
+        values = gtsam.Values()
+        values.insert(keys[0], gtsam.Pose3(gtsam.Rot3(init.rotation), init.position))
+        solved = levenberg_marquardt(stack, values)
+    else:
+        track = max(1, int(round(track_window * rig.rate / block)))
+        start = _track(stack, len(blocks), (max(0, count - window), count), init.rotation, init.position, track)
+        single = _local_lm(stack, *start, np.arange(len(blocks)), np.arange(len(blocks)), iterations=4)
+        density = motion_density(single[0], single[1], single[3], np.array([b.t for b in blocks]))
+        solved = _chain(stack, keys, blocks, single[0], single[1], density)
+    estimates = _checked_estimates(stack, solved, blocks, keys, static, covariances, gate)
+    sigmas = None if density is None else np.array([density.rotation, density.position])
+    return BatchResult(estimates, account, init, count, solved.iterations, solved.error, sigmas)
+
+
+def _checked_estimates(stack, solved, blocks, keys, static, covariances, gate):
+    """An Estimate per block with its marginal covariance and its quality."""
+    unique = stack.unique_keys
+    marginals = gtsam.Marginals(solved.linearized, solved.values)
+    covariance = {key: marginals.marginalCovariance(key) for key in unique}
+    rotation, position = pose_arrays(solved.values, keys)
+    chi2, _, _ = stack.normal_equations(rotation, position)
+    if static:
+        verdict = assess(chi2.sum(), stack.rows.sum(), np.linalg.inv(covariance[unique[0]]), gate)
+        verdicts = [verdict] * len(blocks)
+    else:
+        verdicts = [assess(c, rows, np.linalg.inv(covariance[key]), gate)
+                    for c, rows, key in zip(chi2, stack.rows, keys)]
+    return [Estimate(t=b.t, rotation=R, position=p, covariance=covariance[key] if covariances else None,
+                     quality=quality, reason=reason)
+            for b, R, p, key, (quality, reason) in zip(blocks, rotation, position, keys, verdicts)]
