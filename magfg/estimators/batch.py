@@ -14,7 +14,8 @@ factors, found in five steps:
 5. The chain: LM over all blocks with that density, from the single-block poses.
 
 Every estimate is then checked by ``magfg.estimators.quality.assess``: a chain pose on its
-own factors' χ² and its marginal information; the static pose on the whole solve.
+own factors' χ² and its marginal information (``no_data`` if the block has no usable
+sample); the static pose on the whole solve.
 """
 
 from dataclasses import dataclass
@@ -23,18 +24,19 @@ import gtsam
 import numpy as np
 
 from factors.lie import se3_retract, so3_log
-from magfg.core.estimate import Estimate
+from magfg.core.estimate import NO_DATA, Estimate
 from magfg.core.sample import SampleAccount
 from magfg.estimators.blocks import blocks_of
 from magfg.estimators.initializer import GlobalInitializer
 from magfg.estimators.noise import graph_noise
-from magfg.estimators.quality import QualityGate, assess
+from magfg.estimators.quality import QualityGate, assess, worst_sigmas
 from magfg.estimators.solve import StackedBlocks, levenberg_marquardt, pose_arrays
 
 # The single-block poses' errors from unmodelled rig errors follow the EPM configuration,
 # which changes over about a second; the variogram is fitted beyond that, up to this span.
 VARIOGRAM_LAGS = (2.0, 20.0)  # s
 _HALF_NORMAL_MEDIAN = 0.4549  # median of χ²(1): median(d²) = 0.4549 σ² for Gaussian d
+_MIN_PAIRS = 10  # pairs of usable poses a lag needs to enter the variogram
 
 
 @dataclass
@@ -91,9 +93,16 @@ def _local_lm(stack, rotation, position, blocks, owner, iterations=20, tolerance
     return rotation, position, chi2, H
 
 
-def _track(stack, count, fix_blocks, fix_rotation, fix_position, window):
+def _determined(information, gate):
+    """Which poses (P,) their information (P, 6, 6) determines within the gate's σ limits."""
+    sigmas = np.array([worst_sigmas(H, gate) for H in information])
+    return (sigmas[:, 0] <= gate.max_rotation_sigma) & (sigmas[:, 1] <= gate.max_position_sigma)
+
+
+def _track(stack, count, fix_blocks, fix_rotation, fix_position, window, gate):
     """Start poses (B, 3, 3), (B, 3): the fix on its blocks, then windows of ``window`` blocks
-    solved one after another outward from it, each from its neighbour's pose."""
+    solved one after another outward from it, each from its neighbour's pose (kept, if the
+    window does not determine a pose)."""
     rotation, position = np.empty((count, 3, 3)), np.empty((count, 3))
     first, last = fix_blocks
     rotation[first:last], position[first:last] = fix_rotation, fix_position
@@ -101,22 +110,31 @@ def _track(stack, count, fix_blocks, fix_rotation, fix_position, window):
     spans += [(max(0, b - window), b, b) for b in range(first, 0, -window)]
     for lo, hi, neighbour in spans:
         blocks = np.arange(lo, hi)
-        R, p, _, _ = _local_lm(stack, rotation[neighbour][None], position[neighbour][None], blocks,
+        R, p, _, H = _local_lm(stack, rotation[neighbour][None], position[neighbour][None], blocks,
                                np.zeros(len(blocks), dtype=int), iterations=3)
+        if not _determined(H, gate)[0]:
+            R, p = rotation[neighbour][None], position[neighbour][None]
         rotation[lo:hi], position[lo:hi] = R[0], p[0]
     return rotation, position
 
 
-def _variogram_fit(increments, dt, lags):
-    """(intercept, slope) of the robust variance of lag-k increments (per axis) against k·dt."""
-    variances = np.array([np.median(increments(k) ** 2) / _HALF_NORMAL_MEDIAN for k in lags])
-    slope, intercept = np.polyfit(lags * dt, variances, 1)
+def _variogram_fit(increments, usable, dt, lags):
+    """(intercept, slope) of the robust variance of lag-k increments (per axis, between usable
+    poses) against k·dt."""
+    pairs = [usable[:-k] & usable[k:] for k in lags]
+    fitted = [(k, np.median(increments(k)[both] ** 2)) for k, both in zip(lags, pairs) if both.sum() >= _MIN_PAIRS]
+    if len(fitted) < 2:
+        return None
+    k, median = np.array(fitted).T
+    slope, intercept = np.polyfit(k * dt, median / _HALF_NORMAL_MEDIAN, 1)
     return max(intercept, 0.0), slope
 
 
-def motion_density(rotation, position, information, t):
+def motion_density(rotation, position, information, t, usable=None, fallback=None):
     """Random-walk densities that fit the single-block poses (B, 3, 3), (B, 3) with their own
-    information (B, 6, 6) at block times t (B,).
+    information (B, 6, 6) at block times t (B,), of which ``usable`` (B,) (default: all with
+    a positive definite information) are well determined. Where the data are too few to
+    tell, ``fallback`` (a ``MotionDensity``) is used.
 
     For a random walk q seen through estimates of scatter σ², the variance of lag-τ
     differences is 2σ² + q·τ (a variogram); a steady drift adds to the slope. Fitted beyond
@@ -135,7 +153,9 @@ def motion_density(rotation, position, information, t):
     lo = min(lo, max(hi - 1, 1))
     lags = np.arange(max(lo, 1), max(hi, lo + 1, 2) + 1)
     lags = lags[lags < count]
-    usable = np.all(np.isfinite(information), axis=(1, 2)) & (np.linalg.eigvalsh(information)[:, 0] > 0)
+    definite = np.all(np.isfinite(information), axis=(1, 2))
+    definite[definite] = np.linalg.eigvalsh(information[definite])[:, 0] > 0
+    usable = definite if usable is None else definite & usable
     claimed = np.full((count, 6), np.inf)
     claimed[usable] = np.einsum("bii->bi", np.linalg.inv(information[usable]))
     densities = []
@@ -145,10 +165,11 @@ def motion_density(rotation, position, information, t):
     }
     for axes, name in ((slice(0, 3), "rotation"), (slice(3, 6), "position")):
         claimed_variance = float(np.median(claimed[usable, axes])) if usable.any() else np.inf
-        if len(lags) < 2 or not np.isfinite(claimed_variance):
-            densities.append(np.inf)  # too short to tell: the blocks decide alone
+        fit = _variogram_fit(increments[name], usable, dt, lags) if np.isfinite(claimed_variance) else None
+        if fit is None:
+            densities.append(getattr(fallback, name))
             continue
-        intercept, slope = _variogram_fit(increments[name], dt, lags)
+        intercept, slope = fit
         scatter = max(intercept / 2.0, claimed_variance)
         q = max(slope, scatter / duration)
         densities.append(np.sqrt(q * claimed_variance / scatter))
@@ -166,6 +187,21 @@ def _chain(stack, keys, blocks, rotation, position, density):
                                                  density.noise(blocks[i].t - blocks[i - 1].t)))
     stack.extra = between
     return levenberg_marquardt(stack, values)
+
+
+def _without_misfits(stack, solved, keys, gate, rounds=6):
+    """Leave out of the chain the blocks whose own factors fit worse than the gate allows at
+    the solution (wrong EPM poses, a motion the chain cannot follow), so that they do not
+    pull their neighbours, and solve again; their poses are then the motion model's. A
+    block left out that fits at the new solution (it was only pulled) comes back."""
+    for _ in range(rounds):
+        chi2, _, _ = stack.normal_equations(*pose_arrays(solved.values, keys))
+        fits = chi2 / np.maximum(stack.rows - 6, 1) <= gate.max_reduced_chi2
+        if np.array_equal(fits, stack.active) or not fits.any():
+            break
+        stack.active = fits
+        solved = levenberg_marquardt(stack, solved.values)
+    return solved
 
 
 def batch_refine(recording, rig, block=None, static=False, init_window=4.0, track_window=4.0, covariances=True,
@@ -190,7 +226,8 @@ def batch_refine(recording, rig, block=None, static=False, init_window=4.0, trac
     if not init.ok:
         raise ValueError(f"no pose fix anywhere in the recording: {init.reason}")
     keys = [gtsam.symbol("x", 0 if static else i) for i in range(len(blocks))]
-    stack = StackedBlocks(blocks, keys, recording.epm_moment, graph_noise(rig), rig.up_world)
+    noise = graph_noise(rig)
+    stack = StackedBlocks(blocks, keys, recording.epm_moment, noise, rig.up_world)
     density = None
     if static:
         values = gtsam.Values()
@@ -198,10 +235,16 @@ def batch_refine(recording, rig, block=None, static=False, init_window=4.0, trac
         solved = levenberg_marquardt(stack, values)
     else:
         track = max(1, int(round(track_window * rig.rate / block)))
-        start = _track(stack, len(blocks), (max(0, count - window), count), init.rotation, init.position, track)
-        single = _local_lm(stack, *start, np.arange(len(blocks)), np.arange(len(blocks)), iterations=4)
-        density = motion_density(single[0], single[1], single[3], np.array([b.t for b in blocks]))
-        solved = _chain(stack, keys, blocks, single[0], single[1], density)
+        rotation, position = _track(stack, len(blocks), (max(0, count - window), count), init.rotation,
+                                    init.position, track, gate)
+        every = np.arange(len(blocks))
+        R, p, _, H = _local_lm(stack, rotation, position, every, every, iterations=4)
+        alone = _determined(H, gate)  # blocks that determine their pose alone start there
+        rotation[alone], position[alone] = R[alone], p[alone]
+        density = motion_density(R, p, H, np.array([b.t for b in blocks]), alone,
+                                 MotionDensity(noise.rotation_per_sqrt_second, noise.position_per_sqrt_second))
+        solved = _chain(stack, keys, blocks, rotation, position, density)
+        solved = _without_misfits(stack, solved, keys, gate)
     estimates = _checked_estimates(stack, solved, blocks, keys, static, covariances, gate)
     sigmas = None if density is None else np.array([density.rotation, density.position])
     return BatchResult(estimates, account, init, count, solved.iterations, solved.error, sigmas)
@@ -218,8 +261,11 @@ def _checked_estimates(stack, solved, blocks, keys, static, covariances, gate):
         verdict = assess(chi2.sum(), stack.rows.sum(), np.linalg.inv(covariance[unique[0]]), gate)
         verdicts = [verdict] * len(blocks)
     else:
-        verdicts = [assess(c, rows, np.linalg.inv(covariance[key]), gate)
+        verdicts = [assess(c, rows, np.linalg.inv(covariance[key]), gate) if rows
+                    else (NO_DATA, "no usable sample in the block: the pose is the motion model's alone")
                     for c, rows, key in zip(chi2, stack.rows, keys)]
+        verdicts = [(q, r if active else f"{r}; its factors were left out of the chain")
+                    for (q, r), active in zip(verdicts, stack.active)]
     return [Estimate(t=b.t, rotation=R, position=p, covariance=covariance[key] if covariances else None,
                      quality=quality, reason=reason)
             for b, R, p, key, (quality, reason) in zip(blocks, rotation, position, keys, verdicts)]

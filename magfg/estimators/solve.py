@@ -82,6 +82,8 @@ class StackedBlocks:
     the static solve); noise: ``GraphNoise``; extra: a ``NonlinearFactorGraph`` of
     GTSAM-native factors on the same keys (linearized by GTSAM, no Python callbacks).
     Blocks with fewer configurations than the largest are padded with zero-weight rows.
+    ``active`` (B,) says which blocks' factors enter ``linearize`` (all, unless a caller
+    leaves some out); ``whitened`` and ``normal_equations`` evaluate every block.
     """
 
     def __init__(self, blocks, keys, epm_moment, noise, up_world, extra=None):
@@ -108,6 +110,7 @@ class StackedBlocks:
                 self.up_sensor[i] = b.up_sensor
                 self.gravity_weight[i] = np.sqrt(b.accel_count) / noise.gravity
         self.rows = np.count_nonzero(self.field_weight, axis=(1, 2)) + 3 * (self.gravity_weight > 0)
+        self.active = np.ones(count, dtype=bool)
 
     def whitened(self, rotation, position, blocks=slice(None)):
         """Whitened residuals (B, r) and Jacobians (B, r, 6) of the blocks ``blocks`` (a slice or
@@ -142,6 +145,7 @@ class StackedBlocks:
         residual, jacobian = self.whitened(*self.block_poses(values))
         linear = self.extra.linearize(values) if self.extra is not None else gtsam.GaussianFactorGraph()
         unit = gtsam.noiseModel.Unit.Create(residual.shape[1])
-        for key, r, J in zip(self.keys, residual, jacobian):
-            linear.add(gtsam.JacobianFactor(key, J, -r, unit))
+        for key, r, J, active in zip(self.keys, residual, jacobian, self.active):
+            if active:
+                linear.add(gtsam.JacobianFactor(key, J, -r, unit))
         return linear
