@@ -189,19 +189,24 @@ def _chain(stack, keys, blocks, rotation, position, density):
     return levenberg_marquardt(stack, values)
 
 
-def _without_misfits(stack, solved, keys, gate, rounds=6):
-    """Leave out of the chain the blocks whose own factors fit worse than the gate allows at
-    the solution (wrong EPM poses, a motion the chain cannot follow), so that they do not
-    pull their neighbours, and solve again; their poses are then the motion model's. A
-    block left out that fits at the new solution (it was only pulled) comes back."""
-    for _ in range(rounds):
-        chi2, _, _ = stack.normal_equations(*pose_arrays(solved.values, keys))
-        fits = chi2 / np.maximum(stack.rows - 6, 1) <= gate.max_reduced_chi2
-        if np.array_equal(fits, stack.active) or not fits.any():
-            break
-        stack.active = fits
-        solved = levenberg_marquardt(stack, solved.values)
-    return solved
+def _without_misfits(stack, solved, keys, gate):
+    """Leave out of the chain the blocks whose data no pose explains (wrong EPM poses, a
+    motion within the block), so that they do not pull their neighbours, and solve again;
+    their poses are then the motion model's. A block that misfits at the chain's solution
+    is refitted alone from there: only if it still fits worse than the gate is it left out
+    (a block that fits alone is kept: the chain's motion model weighs against it)."""
+    rotation, position = pose_arrays(solved.values, keys)
+    chi2, _, _ = stack.normal_equations(rotation, position)
+    dof = np.maximum(stack.rows - 6, 1)
+    misfit = np.flatnonzero(chi2 / dof > gate.max_reduced_chi2)
+    if not len(misfit):
+        return solved
+    _, _, alone, _ = _local_lm(stack, rotation[misfit], position[misfit], misfit, np.arange(len(misfit)), iterations=10)
+    unexplained = misfit[alone / dof[misfit] > gate.max_reduced_chi2]
+    if not len(unexplained) or len(unexplained) == len(keys):
+        return solved
+    stack.active[unexplained] = False
+    return levenberg_marquardt(stack, solved.values)
 
 
 def batch_refine(recording, rig, block=None, static=False, init_window=4.0, track_window=4.0, covariances=True,
@@ -264,7 +269,7 @@ def _checked_estimates(stack, solved, blocks, keys, static, covariances, gate):
         verdicts = [assess(c, rows, np.linalg.inv(covariance[key]), gate) if rows
                     else (NO_DATA, "no usable sample in the block: the pose is the motion model's alone")
                     for c, rows, key in zip(chi2, stack.rows, keys)]
-        verdicts = [(q, r if active else f"{r}; its factors were left out of the chain")
+        verdicts = [(q, r if active else f"{r}; no pose fits the block, its factors were left out of the chain")
                     for (q, r), active in zip(verdicts, stack.active)]
     return [Estimate(t=b.t, rotation=R, position=p, covariance=covariance[key] if covariances else None,
                      quality=quality, reason=reason)
