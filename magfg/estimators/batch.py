@@ -8,10 +8,13 @@ factors, found in five steps:
    ``init_window`` s of the latest blocks) until it succeeds (no prior).
 2. Track: consecutive windows of ``track_window`` s, each solved as one pose from its
    neighbour's, forward and backward from the fix — a start that follows a moving sensor.
-3. Blocks alone: each block's own pose from its window's, all blocks at once (numpy).
+3. Blocks alone: each block's own pose from its window's, all blocks at once (numpy);
+   blocks smaller than the rig's block are grouped into segments of about that size.
 4. Motion density from the data (``motion_density``): how far the single-block poses spread
    and how that spread grows with the time between them.
-5. The chain: LM over all blocks with that density, from the single-block poses.
+5. The chain: LM over all blocks with that density, from the single-block poses (where they
+   are determined; else the tracked ones). Blocks that no pose fits alone are then left out
+   of the chain and it is solved again, so that they do not pull their neighbours.
 
 Every estimate is then checked by ``magfg.estimators.quality.assess``: a chain pose on its
 own factors' χ² and its marginal information (``no_data`` if the block has no usable
@@ -242,11 +245,15 @@ def batch_refine(recording, rig, block=None, static=False, init_window=4.0, trac
         track = max(1, int(round(track_window * rig.rate / block)))
         rotation, position = _track(stack, len(blocks), (max(0, count - window), count), init.rotation,
                                     init.position, track, gate)
-        every = np.arange(len(blocks))
-        R, p, _, H = _local_lm(stack, rotation, position, every, every, iterations=4)
-        alone = _determined(H, gate)  # blocks that determine their pose alone start there
-        rotation[alone], position[alone] = R[alone], p[alone]
-        density = motion_density(R, p, H, np.array([b.t for b in blocks]), alone,
+        # Segments of about the rig's block of configurations (one block by default) alone:
+        # those that determine their pose start the chain there and give its motion density.
+        owner = np.arange(len(blocks)) // max(1, int(np.ceil(rig.block / block)))
+        first = np.flatnonzero(np.diff(owner, prepend=-1))
+        R, p, _, H = _local_lm(stack, rotation[first], position[first], np.arange(len(blocks)), owner, iterations=4)
+        alone = _determined(H, gate)
+        rotation[alone[owner]], position[alone[owner]] = R[owner][alone[owner]], p[owner][alone[owner]]
+        ends = np.append(first[1:] - 1, len(blocks) - 1)
+        density = motion_density(R, p, H, np.array([blocks[i].t for i in ends]), alone,
                                  MotionDensity(noise.rotation_per_sqrt_second, noise.position_per_sqrt_second))
         solved = _chain(stack, keys, blocks, rotation, position, density)
         solved = _without_misfits(stack, solved, keys, gate)
