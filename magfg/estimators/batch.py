@@ -123,7 +123,7 @@ def _track(stack, count, fix_blocks, fix_rotation, fix_position, window, gate):
 
 def _variogram_fit(increments, usable, dt, lags):
     """(intercept, slope) of the robust variance of lag-k increments (per axis, between usable
-    poses) against k·dt."""
+    poses) against k·dt; None with fewer than two lags of enough pairs."""
     pairs = [usable[:-k] & usable[k:] for k in lags]
     fitted = [(k, np.median(increments(k)[both] ** 2)) for k, both in zip(lags, pairs) if both.sum() >= _MIN_PAIRS]
     if len(fitted) < 2:
@@ -152,10 +152,7 @@ def motion_density(rotation, position, information, t, usable=None, fallback=Non
     dt = float(np.median(np.diff(t))) if count > 1 else 1.0
     duration = max(t[-1] - t[0], dt)
     lo, hi = (int(round(x / dt)) for x in VARIOGRAM_LAGS)
-    hi = min(hi, (count - 1) // 3)
-    lo = min(lo, max(hi - 1, 1))
-    lags = np.arange(max(lo, 1), max(hi, lo + 1, 2) + 1)
-    lags = lags[lags < count]
+    lags = np.arange(max(lo, 1), min(hi, (count - 1) // 3) + 1)  # each lag with ≥ 2/3 of the poses paired
     definite = np.all(np.isfinite(information), axis=(1, 2))
     definite[definite] = np.linalg.eigvalsh(information[definite])[:, 0] > 0
     usable = definite if usable is None else definite & usable
