@@ -10,10 +10,11 @@ from scipy.spatial.transform import Rotation
 from factors.lie import so3_exp
 from magfg.core.estimate import NO_DATA, OK, POOR_FIT, UNOBSERVABLE
 from magfg.core.evaluation import evaluate, truth_at
-from magfg.estimators.batch import batch_refine, motion_density
+from magfg.estimators.batch import batch_refine, determined, motion_density
 from magfg.estimators.blocks import blocks_of
 from magfg.estimators.graph_factors import block_factors
 from magfg.estimators.noise import graph_noise
+from magfg.estimators.quality import QualityGate, worst_sigmas
 from magfg.estimators.solve import StackedBlocks
 from magfg.sim.sensor_motion import MotionSpec
 from magfg.sim.sensor_model import draw_errors, read_sensors
@@ -172,3 +173,21 @@ def test_block_size_must_be_positive(rig):
     recording = simulate(SimulationSpec(seconds=2, seed=16))
     with pytest.raises(ValueError, match="block must be at least 1"):
         batch_refine(recording, rig, block=0)
+
+
+def test_determined_agrees_with_the_quality_gate(rng):
+    """The batched observability test against ``worst_sigmas`` one pose at a time, around the limits."""
+    gate = QualityGate()
+    scale = np.repeat([gate.max_rotation_sigma, gate.max_position_sigma], 3)
+    information = []
+    for spread in rng.uniform(0.3, 3.0, size=200):
+        basis = np.linalg.qr(rng.normal(size=(6, 6)))[0]
+        scaled = basis @ np.diag(spread * rng.uniform(0.5, 2.0, size=6)) @ basis.T
+        information.append(scaled / scale[:, None] / scale[None, :])
+    information.append(np.zeros((6, 6)))
+    information.append(np.full((6, 6), np.nan))
+    expected = [rot <= gate.max_rotation_sigma and pos <= gate.max_position_sigma
+                for rot, pos in (worst_sigmas(H, gate) for H in information)]
+    got = determined(np.array(information), gate)
+    assert 20 < sum(expected) < 180
+    np.testing.assert_array_equal(got, expected)

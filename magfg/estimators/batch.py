@@ -32,7 +32,7 @@ from magfg.core.sample import SampleAccount
 from magfg.estimators.blocks import blocks_of
 from magfg.estimators.initializer import GlobalInitializer
 from magfg.estimators.noise import graph_noise
-from magfg.estimators.quality import QualityGate, assess, worst_sigmas
+from magfg.estimators.quality import QualityGate, assess
 from magfg.estimators.solve import StackedBlocks, levenberg_marquardt, pose_arrays
 
 # The single-block poses' errors from unmodelled rig errors follow the EPM configuration,
@@ -96,10 +96,18 @@ def _local_lm(stack, rotation, position, blocks, owner, iterations=20, tolerance
     return rotation, position, chi2, H
 
 
-def _determined(information, gate):
-    """Which poses (P,) their information (P, 6, 6) determines within the gate's σ limits."""
-    sigmas = np.array([worst_sigmas(H, gate) for H in information])
-    return (sigmas[:, 0] <= gate.max_rotation_sigma) & (sigmas[:, 1] <= gate.max_position_sigma)
+def determined(information, gate):
+    """Which poses (P,) their information (P, 6, 6) determines within the gate's σ limits:
+    ``magfg.estimators.quality.worst_sigmas`` for many poses at once. In the gate's scaled
+    tangent the covariance's rotation and position blocks must have no eigenvalue above 1."""
+    scale = np.repeat([gate.max_rotation_sigma, gate.max_position_sigma], 3)
+    scaled = scale[:, None] * np.asarray(information, dtype=float) * scale[None, :]
+    result = np.all(np.isfinite(scaled), axis=(1, 2))
+    result[result] = np.linalg.eigvalsh(scaled[result])[:, 0] > 0
+    covariance = np.linalg.inv(scaled[result])
+    result[result] = ((np.linalg.eigvalsh(covariance[:, :3, :3])[:, -1] <= 1.0)
+                      & (np.linalg.eigvalsh(covariance[:, 3:, 3:])[:, -1] <= 1.0))
+    return result
 
 
 def _track(stack, count, fix_blocks, fix_rotation, fix_position, window, gate):
@@ -115,7 +123,7 @@ def _track(stack, count, fix_blocks, fix_rotation, fix_position, window, gate):
         blocks = np.arange(lo, hi)
         R, p, _, H = _local_lm(stack, rotation[neighbour][None], position[neighbour][None], blocks,
                                np.zeros(len(blocks), dtype=int), iterations=3)
-        if not _determined(H, gate)[0]:
+        if not determined(H, gate)[0]:
             R, p = rotation[neighbour][None], position[neighbour][None]
         rotation[lo:hi], position[lo:hi] = R[0], p[0]
     return rotation, position
@@ -247,7 +255,7 @@ def batch_refine(recording, rig, block=None, static=False, init_window=4.0, trac
         owner = np.arange(len(blocks)) // max(1, int(np.ceil(rig.block / block)))
         first = np.flatnonzero(np.diff(owner, prepend=-1))
         R, p, _, H = _local_lm(stack, rotation[first], position[first], np.arange(len(blocks)), owner, iterations=4)
-        alone = _determined(H, gate)
+        alone = determined(H, gate)
         rotation[alone[owner]], position[alone[owner]] = R[owner][alone[owner]], p[owner][alone[owner]]
         ends = np.append(first[1:] - 1, len(blocks) - 1)
         density = motion_density(R, p, H, np.array([blocks[i].t for i in ends]), alone,
