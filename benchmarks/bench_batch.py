@@ -7,7 +7,8 @@ shared machine the CPU time is the steadier figure), LM iterations
 of the final solve, the chain's motion densities, the maximum per-axis position error and
 the maximum orientation error over every estimate after the first fix, the time outside
 the paper's tolerance (5 mm on every axis and tr(I − R̂ᵀR) < 0.1), and the quality counts;
-then the median and worst over seeds. Targets: ≤ 5 s and never outside tolerance.
+then the median and worst over seeds. Targets: ≤ 5 s and never outside tolerance (a
+drifting sensor solved as one static pose is the wrong model: none of its estimates may be ok).
 
 Run: python benchmarks/bench_batch.py [--seeds 1 2 3 --seconds 600 --errors realistic]
 """
@@ -75,8 +76,11 @@ def main():
         cpu = np.median([r["cpu"] for r in runs])
         axis = np.array([r["axis_mm"] for r in runs])
         outside = max(r["outside_s"] for r in runs)
+        wrong_model = static and motion != "static"  # a moving sensor solved as one pose
+        target = ("wrong model: no estimate may be ok, " + f"{sum(r['quality'].startswith('quality: 0 ok') for r in runs)}"
+                  f"/{len(runs)} runs have none" if wrong_model else "targets: <= 5 s, 0 s outside")
         print(f"  {motion:<6} {'static' if static else 'chain':<6}: {np.median(wall):.2f} / {wall.max():.2f} s (CPU {cpu:.2f} s), "
-              f"{np.median(axis):.2f} / {axis.max():.2f} mm, {outside:.1f} s  (targets: <= 5 s, 0 s outside)")
+              f"{np.median(axis):.2f} / {axis.max():.2f} mm, {outside:.1f} s  ({target})")
 
 
 if __name__ == "__main__":
