@@ -117,7 +117,9 @@ def with_frozen_epms(recording, start, stop):
 
 def test_blocks_with_wrong_epm_poses_are_left_out_and_do_not_pull_their_neighbours(rig):
     """The arms report a frozen pose for 12 s while the EPMs keep moving: those blocks are
-    poor fits, left out of the chain; every ok pose stays within a millimetre."""
+    poor fits, left out of the chain; every ok pose stays within 2 mm (the drifting sensor
+    turns 2°/s inside each block, which alone costs about 1.2 mm, see bench_batch; the
+    block where the arms resume loses half its samples to the EPM-jump screen)."""
     recording = with_frozen_epms(simulate(SimulationSpec(seconds=50, seed=14, motion=MotionSpec("drift"))), 1000, 1600)
     result = batch_refine(recording, rig)
     quality = np.array([e.quality for e in result.estimates])
@@ -126,7 +128,7 @@ def test_blocks_with_wrong_epm_poses_are_left_out_and_do_not_pull_their_neighbou
     assert np.all(quality[wrong] == POOR_FIT)
     assert all("left out of the chain" in e.reason for e, w in zip(result.estimates, wrong) if w)
     assert np.mean(quality[~wrong] == OK) > 0.9
-    assert max_axis_error(recording, [e for e in result.estimates if e.ok]).max() < 1e-3
+    assert max_axis_error(recording, [e for e in result.estimates if e.ok]).max() < 2e-3
 
 
 def resimulated(rig, recording, epm_position, epm_axis, seed=0):

@@ -27,12 +27,12 @@ import gtsam
 import numpy as np
 
 from factors.lie import se3_retract, so3_log
-from magfg.core.estimate import NO_DATA, Estimate
+from magfg.core.estimate import Estimate
 from magfg.core.sample import SampleAccount
-from magfg.estimators.blocks import blocks_of
+from magfg.estimators.blocks import blocks_of, merge_blocks
 from magfg.estimators.initializer import GlobalInitializer
 from magfg.estimators.noise import graph_noise
-from magfg.estimators.quality import QualityGate, assess
+from magfg.estimators.quality import QualityGate, assess_estimate
 from magfg.estimators.solve import StackedBlocks, levenberg_marquardt, pose_arrays
 
 # The single-block poses' errors from unmodelled rig errors follow the EPM configuration,
@@ -227,7 +227,7 @@ def batch_refine(recording, rig, block=None, static=False, init_window=4.0, trac
     if block < 1:
         raise ValueError(f"block must be at least 1 sample, got {block}")
     account = SampleAccount()
-    blocks = blocks_of(recording, block, account)
+    blocks = blocks_of(recording, block, account, rig=rig)
     if not blocks:
         raise ValueError(f"the recording has {recording.n_samples} samples, fewer than one block of {block}")
     initializer = initializer or GlobalInitializer(rig, recording.epm_moment)
@@ -275,12 +275,13 @@ def _checked_estimates(stack, solved, blocks, keys, static, covariances, gate):
     rotation, position = pose_arrays(solved.values, keys)
     chi2, _, _ = stack.normal_equations(rotation, position)
     if static:
-        verdict = assess(chi2.sum(), stack.rows.sum(), np.linalg.inv(covariance[unique[0]]), gate)
+        whole = merge_blocks(blocks)
+        verdict = assess_estimate(chi2.sum(), stack.rows.sum(), np.linalg.inv(covariance[unique[0]]),
+                                  whole.n_configurations, whole.dropped, gate)
         verdicts = [verdict] * len(blocks)
     else:
-        verdicts = [assess(c, rows, np.linalg.inv(covariance[key]), gate) if rows
-                    else (NO_DATA, "no usable sample in the block: the pose is the motion model's alone")
-                    for c, rows, key in zip(chi2, stack.rows, keys)]
+        verdicts = [assess_estimate(c, rows, np.linalg.inv(covariance[key]), b.n_configurations, b.dropped, gate)
+                    for c, rows, key, b in zip(chi2, stack.rows, keys, blocks)]
         verdicts = [(q, r if active else f"{r}; no pose fits the block, its factors were left out of the chain")
                     for (q, r), active in zip(verdicts, stack.active)]
     return [Estimate(t=b.t, rotation=R, position=p, covariance=covariance[key] if covariances else None,
