@@ -7,6 +7,7 @@ from magfg.commands.arguments import output_folder, positive
 from magfg.commands.info import describe
 from magfg.commands.localize import localize
 from magfg.io.estimates import write_estimates_csv
+from magfg.core.estimate import quality_summary
 from magfg.core.evaluation import evaluate
 from magfg.io.recording import read_recording, write_recording
 from magfg.sim.simulator import SimulationSpec, simulate
@@ -32,6 +33,6 @@ def run(args):
         csv_path = folder / f"estimate_{method}.csv"
         write_estimates_csv(csv_path, estimates)
         print(f"{method} ({csv_path}): {account.summary()}")
-        for line in notes + evaluate(recording, estimates).summary_lines():
+        for line in [quality_summary(estimates)] + notes + evaluate(recording, estimates).summary_lines():
             print("  " + line)
     return 0
