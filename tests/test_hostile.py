@@ -7,6 +7,7 @@ corpus (2,000 items) is ``benchmarks/bench_hostile.py``.
 """
 
 import numpy as np
+import pytest
 from scipy.spatial.transform import Rotation
 
 from hostile.corpus import KINDS, make_item
@@ -59,4 +60,6 @@ def test_hostile_corpus_subset(tmp_path):
     assert {r.kind for r in records} == set(KINDS)
     assert {r.index for r in records} == set(range(len(KINDS)))
     failures = [r for r in records if is_failure(r)]
-    assert not failures, "hostile inputs that fail issue 8's target:\n" + "\n".join(failure_groups(failures))
+    if failures:
+        pytest.fail(f"{len(failures)} of {len(records)} runs fail issue 8's target:\n" + "\n".join(failure_groups(failures)),
+                    pytrace=False)

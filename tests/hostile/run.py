@@ -29,6 +29,7 @@ from pathlib import Path
 
 from hostile.corpus import make_item, write_item
 from hostile.judge import judge_csv
+from magfg.cli import main
 
 METHOD_ARGS = {
     "smoother": ["--method", "smoother"],
@@ -64,8 +65,6 @@ def _where(formatted):
 
 def run_method(item, path, method, workdir):
     """Run one ``magfg localize`` in this process; a plain dict describing what happened."""
-    from magfg.cli import main
-
     out_csv = Path(workdir) / f"est-{os.getpid()}.csv"
     out_csv.unlink(missing_ok=True)
     stdout, stderr, escaped, escaped_message = io.StringIO(), io.StringIO(), "", ""
