@@ -24,6 +24,7 @@ from factors import (
 )
 from factors.cylinder import SURFACE_MARGIN, _cel_channels, cel_steps
 from factors.gtsam_factors import field_factor, field_norm_factor, noise_model, stacked_block_factor
+from pose_derivatives import numerical_jacobian
 
 RADIUS, LENGTH, MOMENT = 0.0508, 0.1016, 970.1  # the rig's N52 EPMs: m, m, A·m²
 CYLINDER = CylinderField(RADIUS, LENGTH)
@@ -288,20 +289,6 @@ def test_sensor_models_jacobians_with_the_cylinder_match_central_differences(rng
             np.testing.assert_array_equal(ours, separate)
 
 
-def factor_numeric_jacobian(factor, pose, step=1e-6):
-    columns = []
-    for k in range(6):
-        xi = np.zeros(6)
-        xi[k] = step
-        errors = []
-        for sign in (1, -1):
-            values = gtsam.Values()
-            values.insert(KEY, pose.retract(sign * xi))
-            errors.append(factor.unwhitenedError(values))
-        columns.append((errors[0] - errors[1]) / (2 * step))
-    return np.stack(columns, axis=-1)
-
-
 def factor_jacobian(factor, values):
     return factor.linearize(values).jacobian()[0] * factor.noiseModel().sigmas()[:, None]
 
@@ -328,7 +315,7 @@ def test_gtsam_factors_with_the_cylinder_match_the_models_and_numerical_derivati
                 np.concatenate([norm - np.linalg.norm(mag, axis=-1), (field - mag).ravel()])]
     for factor, error in zip(factors, expected):
         np.testing.assert_allclose(factor.unwhitenedError(values), error, rtol=1e-12, atol=1e-18)
-        numeric = factor_numeric_jacobian(factor, pose)
+        numeric = numerical_jacobian(factor, pose)
         np.testing.assert_allclose(factor_jacobian(factor, values), numeric, rtol=1e-6,
                                    atol=1e-6 * np.abs(numeric).max())
     dipole_factor = field_factor(KEY, mag[0], centres[0], axes[0], moments, noise_model([3e-6] * 3))

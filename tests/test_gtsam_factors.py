@@ -18,6 +18,7 @@ from factors.gtsam_factors import (
 from magfg.estimators.blocks import Block
 from magfg.estimators.graph_factors import block_factors
 from magfg.estimators.noise import graph_noise
+from pose_derivatives import numerical_jacobian
 
 KEY = gtsam.symbol("x", 0)
 
@@ -38,21 +39,6 @@ def scene(rng):
     values.insert(KEY, pose)
     return dict(epm_position=epm_position, epm_axis=epm_axis, moment=moment, R=R, p=p, mag=mag,
                 pose=pose, values=values)
-
-
-def numerical_jacobian(factor, pose, step=1e-6):
-    """Central differences of the unwhitened error along Pose3.retract."""
-    columns = []
-    for k in range(6):
-        xi = np.zeros(6)
-        xi[k] = step
-        errors = []
-        for sign in (1, -1):
-            values = gtsam.Values()
-            values.insert(KEY, pose.retract(sign * xi))
-            errors.append(factor.unwhitenedError(values))
-        columns.append((errors[0] - errors[1]) / (2 * step))
-    return np.stack(columns, axis=-1)
 
 
 def analytic_jacobian(factor, values):
