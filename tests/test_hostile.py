@@ -1,9 +1,10 @@
 """Issue 8's hostile-input target on a seeded subset of the corpus in tests/hostile/.
 
-One item of every mutation kind (malformed files and valid-but-wrong data), each run with
-every method through ``magfg.cli.main`` in a worker process: no traceback, crash, hang or
-odd exit, and no estimate marked ``ok`` more than 20 mm and 5 σ off the truth. The full
-corpus (2,000 items) is ``benchmarks/bench_hostile.py``.
+The first two items of every mutation kind (malformed files and valid-but-wrong data) of
+the benchmark's corpus (seed 0), each run with every method through ``magfg.cli.main`` in a
+worker process: no traceback, crash, hang or odd exit, and no estimate marked ``ok`` more
+than 20 mm and 5 σ off the truth. The full corpus (2,000 items) is
+``benchmarks/bench_hostile.py --items 2000 --seed 0``.
 """
 
 import numpy as np
@@ -17,7 +18,8 @@ from hostile.run import run_corpus
 from magfg.core.estimate import Estimate
 from magfg.io.estimates import write_estimates_csv
 
-SEED = 8
+SEED = 0  # the benchmark's corpus
+ITEMS = 2 * len(KINDS)
 TIMEOUT = 300.0  # s per run; a normal run takes about a second, so only a real hang reaches it
 
 
@@ -54,11 +56,11 @@ def test_judge_uses_sigma_along_the_error_in_the_world_frame(tmp_path):
 
 
 def test_hostile_corpus_subset(tmp_path):
-    tasks = [(SEED, index, None) for index in range(len(KINDS))]
+    tasks = [(SEED, index, None) for index in range(ITEMS)]
     records = [Record(seed, index, KINDS[index % len(KINDS)], result.get("detail", ""), method, result)
                for seed, index, method, result in run_corpus(tasks, tmp_path, workers=2, timeout=TIMEOUT)]
     assert {r.kind for r in records} == set(KINDS)
-    assert {r.index for r in records} == set(range(len(KINDS)))
+    assert {r.index for r in records} == set(range(ITEMS))
     failures = [r for r in records if is_failure(r)]
     if failures:
         pytest.fail(f"{len(failures)} of {len(records)} runs fail issue 8's target:\n" + "\n".join(failure_groups(failures)),
