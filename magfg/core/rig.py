@@ -83,6 +83,14 @@ class ErrorBudget:
 
 
 @dataclass(frozen=True)
+class RobotLimits:
+    """How fast the localized robot can move (rig.toml [robot])."""
+
+    max_speed: float  # m/s
+    max_angular_speed: float  # rad/s
+
+
+@dataclass(frozen=True)
 class Rig:
     workspace_side: float  # m, cube centred on the world origin
     epm: EPMSpec
@@ -94,6 +102,7 @@ class Rig:
     ekf: EKFParams
     error_budgets: dict  # name -> ErrorBudget
     factor_graph_field_relative_error: float  # relative field-model error the factor graph allows for
+    robot: RobotLimits
 
     @property
     def up_world(self):
@@ -135,6 +144,7 @@ def _read_rig(text):
         ekf=EKFParams(**ekf),
         error_budgets={name: ErrorBudget(name=name, **v) for name, v in raw["errors"].items()},
         factor_graph_field_relative_error=raw["factor_graph"]["field_relative_error"],
+        robot=RobotLimits(**raw["robot"]),
     )
 
 

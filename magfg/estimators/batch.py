@@ -32,12 +32,13 @@ from magfg.core.sample import SampleAccount
 from magfg.estimators.blocks import blocks_of, merge_blocks
 from magfg.estimators.initializer import GlobalInitializer
 from magfg.estimators.noise import graph_noise
-from magfg.estimators.quality import QualityGate, assess_estimate
+from magfg.estimators.quality import ContinuityGate, QualityGate, assess_estimate, inflated
 from magfg.estimators.solve import StackedBlocks, levenberg_marquardt, pose_arrays
 
 # The single-block poses' errors from unmodelled rig errors follow the EPM configuration,
 # which changes over about a second; the variogram is fitted beyond that, up to this span.
 VARIOGRAM_LAGS = (2.0, 20.0)  # s
+MISFIT_REDUCED_CHI2 = 1000.0  # a block that no pose fits better than this is left out of the chain
 _HALF_NORMAL_MEDIAN = 0.4549  # median of χ²(1): median(d²) = 0.4549 σ² for Gaussian d
 _MIN_PAIRS = 10  # pairs of usable poses a lag needs to enter the variogram
 
@@ -197,20 +198,20 @@ def _chain(stack, keys, blocks, rotation, position, density):
     return levenberg_marquardt(stack, values)
 
 
-def _without_misfits(stack, solved, keys, gate):
+def _without_misfits(stack, solved, keys):
     """Leave out of the chain the blocks whose data no pose explains (wrong EPM poses, a
     motion within the block), so that they do not pull their neighbours, and solve again;
     their poses are then the motion model's. A block that misfits at the chain's solution
-    is refitted alone from there: only if it still fits worse than the gate is it left out
+    is refitted alone from there: only if it still fits worse than that is it left out
     (a block that fits alone is kept: the chain's motion model weighs against it)."""
     rotation, position = pose_arrays(solved.values, keys)
     chi2, _, _ = stack.normal_equations(rotation, position)
     dof = np.maximum(stack.rows - 6, 1)
-    misfit = np.flatnonzero(chi2 / dof > gate.max_reduced_chi2)
+    misfit = np.flatnonzero(chi2 / dof > MISFIT_REDUCED_CHI2)
     if not len(misfit):
         return solved
     _, _, alone, _ = _local_lm(stack, rotation[misfit], position[misfit], misfit, np.arange(len(misfit)), iterations=10)
-    unexplained = misfit[alone / dof[misfit] > gate.max_reduced_chi2]
+    unexplained = misfit[alone / dof[misfit] > MISFIT_REDUCED_CHI2]
     if not len(unexplained) or len(unexplained) == len(keys):
         return solved
     stack.active[unexplained] = False
@@ -261,14 +262,16 @@ def batch_refine(recording, rig, block=None, static=False, init_window=4.0, trac
         density = motion_density(R, p, H, np.array([blocks[i].t for i in ends]), alone,
                                  MotionDensity(noise.rotation_per_sqrt_second, noise.position_per_sqrt_second))
         solved = _chain(stack, keys, blocks, rotation, position, density)
-        solved = _without_misfits(stack, solved, keys, gate)
+        solved = _without_misfits(stack, solved, keys)
     estimates = _checked_estimates(stack, solved, blocks, keys, static, covariances, gate)
+    continuity = ContinuityGate(rig.robot)
+    estimates = [continuity.judge(e) for e in estimates]
     sigmas = None if density is None else np.array([density.rotation, density.position])
     return BatchResult(estimates, account, init, count, solved.iterations, solved.error, sigmas)
 
 
 def _checked_estimates(stack, solved, blocks, keys, static, covariances, gate):
-    """An Estimate per block with its marginal covariance and its quality."""
+    """An Estimate per block with its marginal covariance (scaled by max(1, χ²/dof)) and its quality."""
     unique = stack.unique_keys
     marginals = gtsam.Marginals(solved.linearized, solved.values)
     covariance = {key: marginals.marginalCovariance(key) for key in unique}
@@ -276,14 +279,16 @@ def _checked_estimates(stack, solved, blocks, keys, static, covariances, gate):
     chi2, _, _ = stack.normal_equations(rotation, position)
     if static:
         whole = merge_blocks(blocks)
-        verdict = assess_estimate(chi2.sum(), stack.rows.sum(), np.linalg.inv(covariance[unique[0]]),
+        reported = [inflated(covariance[unique[0]], chi2.sum(), stack.rows.sum())] * len(blocks)
+        verdict = assess_estimate(chi2.sum(), stack.rows.sum(), np.linalg.inv(reported[0]),
                                   whole.n_configurations, whole.dropped, gate)
         verdicts = [verdict] * len(blocks)
     else:
-        verdicts = [assess_estimate(c, rows, np.linalg.inv(covariance[key]), b.n_configurations, b.dropped, gate)
-                    for c, rows, key, b in zip(chi2, stack.rows, keys, blocks)]
+        reported = [inflated(covariance[key], c, rows) for key, c, rows in zip(keys, chi2, stack.rows)]
+        verdicts = [assess_estimate(c, rows, np.linalg.inv(cov), b.n_configurations, b.dropped, gate)
+                    for c, rows, cov, b in zip(chi2, stack.rows, reported, blocks)]
         verdicts = [(q, r if active else f"{r}; no pose fits the block, its factors were left out of the chain")
                     for (q, r), active in zip(verdicts, stack.active)]
-    return [Estimate(t=b.t, rotation=R, position=p, covariance=covariance[key] if covariances else None,
+    return [Estimate(t=b.t, rotation=R, position=p, covariance=cov if covariances else None,
                      quality=quality, reason=reason)
-            for b, R, p, key, (quality, reason) in zip(blocks, rotation, position, keys, verdicts)]
+            for b, R, p, cov, (quality, reason) in zip(blocks, rotation, position, reported, verdicts)]

@@ -27,8 +27,9 @@ MIN_EPM_DISTANCE = 0.01  # m: an estimate this close to an EPM centre has diverg
 # Table I's R allows ~100 µT per field axis, 30 × the sensor noise: a converged block's innovation
 # χ²/dof (by R) is ~1e-3 on noise-only data and below 0.3 under the realistic error budget; a pose
 # ≥ 10 mm off gives ≥ 3 (benchmarks/bench_quality.py). Above 2 (residuals ≈ 140 µT RMS, as the
-# factor graph's 1000 at 3.9 µT) the block is not explained within R.
-EKF_GATE = QualityGate(max_reduced_chi2=2.0)
+# factor graph's 1000 at 3.9 µT) the block is not explained within R. The same R makes the
+# information's σ about 30 × pessimistic, so the σ limit is the paper's 5 mm tolerance itself.
+EKF_GATE = QualityGate(max_reduced_chi2=2.0, max_position_sigma=5e-3)
 _EYE3, _EYE6 = np.eye(3), np.eye(6)
 _EYE3.flags.writeable = _EYE6.flags.writeable = False
 

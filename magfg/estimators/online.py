@@ -1,22 +1,45 @@
-"""Run an estimator over a recording and report what it did."""
+"""Online estimators by name, their estimates checked for continuity, and a run over a recording."""
 
 import sys
 
 from tqdm import tqdm
 
 from magfg.estimators.ekf import PaperEKF
+from magfg.estimators.quality import ContinuityGate
 from magfg.estimators.smoother import FixedLagLocalizer
 
 ONLINE_METHODS = ("smoother", "ekf")
 
 
+class ContinuityChecked:
+    """An online estimator whose estimates also pass the robot's speed limits (``ContinuityGate``).
+
+    Every other attribute (``account``, ``status``, …) is the wrapped estimator's.
+    """
+
+    def __init__(self, estimator, robot):
+        self.estimator = estimator
+        self.continuity = ContinuityGate(robot)
+
+    def push(self, sample):
+        estimate = self.estimator.push(sample)
+        return None if estimate is None else self.continuity.judge(estimate)
+
+    def __getattr__(self, name):
+        if name == "estimator":  # not yet set (e.g. while unpickling): no recursion
+            raise AttributeError(name)
+        return getattr(self.estimator, name)
+
+
 def make_online_estimator(method, rig, epm_moment, block=None, lag=None):
     """An online estimator for ``method``, fed one sample at a time."""
     if method == "ekf":
-        return PaperEKF(rig, epm_moment, block=block)
-    if method == "smoother":
-        return FixedLagLocalizer(rig, epm_moment, block=block, lag=lag)
-    raise ValueError(f"unknown method {method!r}; choose one of {ONLINE_METHODS}")
+        estimator = PaperEKF(rig, epm_moment, block=block)
+    elif method == "smoother":
+        estimator = FixedLagLocalizer(rig, epm_moment, block=block, lag=lag)
+    else:
+        raise ValueError(f"unknown method {method!r}; choose one of {ONLINE_METHODS}")
+    return ContinuityChecked(estimator, rig.robot)
 
 
 def run_online(estimator, recording, progress=True):

@@ -6,11 +6,14 @@ eigenvalues of the pose information matrix Λ (6, 6, in ξ = [ω, v], 1/rad² an
 scaled by the largest standard deviations a usable pose may have,
 D Λ D with D = diag(σ_rot_max · 1₃, σ_pos_max · 1₃): an eigenvalue below 1 is a pose
 direction the data determine worse than that, so the estimate is ``unobservable``.
+The reported covariance is scaled by max(1, χ²/dof) (``inflated``). Continuity (``ContinuityGate``): an estimate that moved faster than the robot can since
+the last ok one is ``poor_fit``, whatever its own fit.
 """
 
 from dataclasses import dataclass
 
 import numpy as np
+from scipy.spatial.transform import Rotation
 
 from magfg.core.estimate import NO_DATA, OK, OUTLIER_REJECTED, POOR_FIT, UNOBSERVABLE
 
@@ -18,13 +21,34 @@ from magfg.core.estimate import NO_DATA, OK, OUTLIER_REJECTED, POOR_FIT, UNOBSER
 @dataclass(frozen=True)
 class QualityGate:
     max_reduced_chi2: float = 1000.0  # χ²/dof above this is no longer noise and rig error
-    max_position_sigma: float = 5e-3  # m, worst-direction σ of a usable position
+    max_position_sigma: float = 2e-3  # m, worst-direction σ of a usable position
     max_rotation_sigma: float = np.radians(3.0)  # rad, worst-direction σ of a usable orientation
+
+
+# One block's estimate (the smoother's, a chain pose of the batch). Under the realistic error
+# budget a block's χ²/dof is 4.5 at the median and 108 at p99 (residuals are rig errors the noise
+# model leaves out); the two smoother estimates > 15 mm off in 6,000 had 77 and 155
+# (benchmarks/bench_quality.py). Above 150, 0.5 % of accurate estimates fail. The batch keeps
+# ``QualityGate()``'s 1000: its chain is smoothed over the whole recording, and at 150 a quarter
+# of the blocks of a sensor turning 2°/s (accurate to 3 mm) would fail on the in-block motion.
+BLOCK_GATE = QualityGate(max_reduced_chi2=150.0)
 
 
 def reduced_chi2(chi2, rows):
     """χ² per degree of freedom (rows − 6, at least 1)."""
     return float(chi2) / max(int(rows) - 6, 1)
+
+
+def inflated(covariance, chi2, rows):
+    """``covariance`` scaled by χ²/dof when the residuals exceed what the noise model allows.
+
+    Residuals larger than the noise model's are model error (rig errors, a sensor that moved
+    within a block): the variance factor of weighted least squares, max(1, χ²/dof), keeps the
+    reported σ from claiming more than the data support. None stays None.
+    """
+    if covariance is None or not np.isfinite(chi2):
+        return covariance
+    return np.asarray(covariance) * max(1.0, reduced_chi2(chi2, rows))
 
 
 def worst_sigmas(information, gate):
@@ -93,3 +117,72 @@ def assess_estimate(chi2, rows, information, configurations, dropped, gate=Quali
 
 def _listed(counts):
     return ", ".join(f"{n} {reason}" for reason, n in sorted(counts.items()))
+
+
+CONTINUITY_SIGMAS = 5.0  # combined σ of two estimates allowed on top of the robot's reach
+CONTINUITY_FLOOR_POSITION = 1e-3  # m
+CONTINUITY_FLOOR_ROTATION = np.radians(1.0)  # rad
+
+
+def _position_sigma_along(estimate, direction_world):
+    """σ (m) of an estimate's position along a unit world direction (0 without a covariance)."""
+    if estimate.covariance is None:
+        return 0.0
+    along_sensor = estimate.rotation.T @ direction_world
+    return float(np.sqrt(max(along_sensor @ estimate.covariance[3:, 3:] @ along_sensor, 0.0)))
+
+
+def _rotation_sigma(estimate):
+    if estimate.covariance is None:
+        return 0.0
+    return float(np.sqrt(max(np.linalg.eigvalsh(estimate.covariance[:3, :3]).max(), 0.0)))
+
+
+class ContinuityGate:
+    """Marks an ok estimate that moved faster than the robot can since the last ok one.
+
+    Magnetic data alone cannot tell a moved sensor from a mis-registered magnet (with one
+    EPM, shifting the magnet shifts the best pose by the same amount, at a perfect fit);
+    the robot's own speed limits (rig.toml [robot]) can. Reach between two estimates dt
+    apart: max_speed · dt + ``CONTINUITY_SIGMAS`` · their combined σ + a floor, and the
+    same for the rotation. An estimate beyond reach becomes ``poor_fit``; the reference
+    stays the last ok estimate, so a glitch does not become the new truth.
+    """
+
+    def __init__(self, robot):
+        self.robot = robot
+        self.reference = None  # the last ok estimate
+        self.rejected = 0
+
+    def judge(self, estimate):
+        """``estimate``, marked ``poor_fit`` if it is ok but beyond the robot's reach."""
+        if not estimate.ok:
+            return estimate
+        previous = self.reference
+        if previous is not None:
+            reason = self._beyond_reach(previous, estimate)
+            if reason:
+                self.rejected += 1
+                estimate.quality, estimate.reason = POOR_FIT, reason
+                return estimate
+        self.reference = estimate
+        return estimate
+
+    def _beyond_reach(self, previous, estimate):
+        dt = max(estimate.t - previous.t, 0.0)
+        step = np.asarray(estimate.position) - np.asarray(previous.position)
+        distance = float(np.linalg.norm(step))
+        if distance > 0:
+            direction = step / distance
+            sigma = np.hypot(_position_sigma_along(previous, direction), _position_sigma_along(estimate, direction))
+            reach = self.robot.max_speed * dt + CONTINUITY_SIGMAS * sigma + CONTINUITY_FLOOR_POSITION
+            if distance > reach:
+                return (f"implausible motion: {1e3 * distance:.1f} mm in {dt:.2f} s since the last ok estimate "
+                        f"(the robot moves at most {1e3 * self.robot.max_speed:g} mm/s)")
+        turn = np.linalg.norm(Rotation.from_matrix(np.asarray(previous.rotation).T @ estimate.rotation).as_rotvec())
+        sigma = np.hypot(_rotation_sigma(previous), _rotation_sigma(estimate))
+        reach = self.robot.max_angular_speed * dt + CONTINUITY_SIGMAS * sigma + CONTINUITY_FLOOR_ROTATION
+        if turn > reach:
+            return (f"implausible motion: {np.degrees(turn):.1f}° in {dt:.2f} s since the last ok estimate "
+                    f"(the robot turns at most {np.degrees(self.robot.max_angular_speed):g} °/s)")
+        return None

@@ -28,7 +28,7 @@ from magfg.estimators.graph_factors import block_factors
 from magfg.estimators.initializer import GlobalInitializer
 from magfg.estimators.noise import graph_noise
 from magfg.estimators.outliers import SampleScreen
-from magfg.estimators.quality import QualityGate, assess_estimate
+from magfg.estimators.quality import BLOCK_GATE, QualityGate, assess_estimate, inflated
 from magfg.core.sample import SampleAccount
 
 
@@ -43,10 +43,7 @@ class SmootherSettings:
     lost_reduced_chi2: float = 1000.0  # a block fitting worse than this is an outlier ...
     lost_after: int = 3  # ... and this many in a row mean the track is lost
     relinearize_threshold: float = 1e-3  # rad / m, iSAM2
-    # The check of every estimate. Under the realistic error budget a block's χ²/dof is 4.5 median,
-    # 108 at p99 (residuals are rig errors the noise model leaves out); the two estimates > 15 mm off in
-    # 6,000 had 77 and 155 (benchmarks/bench_quality.py). Above 150, 0.5 % of accurate estimates fail.
-    gate: QualityGate = QualityGate(max_reduced_chi2=150.0)
+    gate: QualityGate = BLOCK_GATE  # the check of every estimate
 
 
 def motion_noise(noise, dt, scale=1.0):
@@ -150,8 +147,9 @@ class FixedLagLocalizer:
             self._last_key, self._last_t = key, block.t
         self._smoother.update(graph, values, stamps)
         self._last_pose = self._smoother.calculateEstimatePose3(self._last_key)
-        covariance = np.asarray(self._smoother.marginalCovariance(self._last_key))
         self._newest_chi2, self._newest_rows = self._own_chi2()
+        covariance = inflated(np.asarray(self._smoother.marginalCovariance(self._last_key)),
+                              self._newest_chi2, self._newest_rows)
         newest = blocks[-1]
         quality, reason = assess_estimate(self._newest_chi2, self._newest_rows, _information(covariance),
                                           newest.n_configurations, newest.dropped, self.settings.gate)
