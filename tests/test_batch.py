@@ -89,12 +89,7 @@ def test_chain_stays_in_tolerance_with_every_estimate_ok(rig, motion, errors):
     # Noise only and static, the chain is as good as one pose; otherwise within the paper's 5 mm.
     assert errors_mm.max() < (0.05 if (errors, motion) == ("none", "static") else 3.0)
     assert evaluate(recording, result.estimates).angle_error_deg.max() < 3.0
-    quality = [e.quality for e in result.estimates]
-    if motion == "static":
-        assert all(q == OK for q in quality), {e.reason for e in result.estimates}
-    else:  # turning 2°/s inside each block, which the static-block model leaves out: honestly poor fits
-        assert quality.count(OK) > 0.5 * len(quality)
-        assert all(q in (OK, POOR_FIT) for q in quality)
+    assert all(e.quality == OK for e in result.estimates), {e.reason for e in result.estimates}
     assert result.iterations <= 6
 
 
@@ -149,8 +144,7 @@ def resimulated(rig, recording, epm_position, epm_axis, seed=0):
 def test_poses_only_the_motion_model_carries_are_unobservable(rig):
     """A sensor turning 2°/s while the EPMs stand still and no accelerometer reading is usable
     for 12 s: rotation about the field is carried by the motion model alone, which the data
-    show to be loose, so those poses are unobservable; most poses with data are ok (the rest
-    are honest poor fits of the turning sensor to the static-block model)."""
+    show to be loose, so those poses are unobservable; the poses with data are ok."""
     recording = simulate(SimulationSpec(seconds=50, seed=14, motion=MotionSpec("drift")))
     frozen = with_frozen_epms(recording, 1000, 1600)
     recording = resimulated(rig, recording, frozen.epm_position, frozen.epm_axis)
@@ -161,7 +155,7 @@ def test_poses_only_the_motion_model_carries_are_unobservable(rig):
     quality = np.array([e.quality for e in result.estimates])
     t = np.array([e.t for e in result.estimates])
     assert np.all(quality[(t > 23.0) & (t < 29.0)] == UNOBSERVABLE)
-    assert np.mean(quality[(t < 19.0) | (t > 33.0)] == OK) > 0.5  # the sensor turns 2°/s: see above
+    assert np.all(quality[(t < 19.0) | (t > 33.0)] == OK)
     assert max_axis_error(recording, [e for e in result.estimates if e.ok]).max() < 1e-3
 
 

@@ -32,7 +32,7 @@ from magfg.core.sample import SampleAccount
 from magfg.estimators.blocks import blocks_of, merge_blocks
 from magfg.estimators.initializer import GlobalInitializer
 from magfg.estimators.noise import graph_noise
-from magfg.estimators.quality import BLOCK_GATE, ContinuityGate, QualityGate, assess_estimate, inflated
+from magfg.estimators.quality import ContinuityGate, QualityGate, assess_estimate, inflated
 from magfg.estimators.solve import StackedBlocks, levenberg_marquardt, pose_arrays
 
 # The single-block poses' errors from unmodelled rig errors follow the EPM configuration,
@@ -219,11 +219,8 @@ def _without_misfits(stack, solved, keys):
 
 
 def batch_refine(recording, rig, block=None, static=False, init_window=4.0, track_window=4.0, covariances=True,
-                 initializer=None, gate=QualityGate(), block_gate=BLOCK_GATE):
+                 initializer=None, gate=QualityGate()):
     """Smoothed pose, covariance and quality for every block of ``recording``.
-
-    ``block_gate`` judges each chain pose on its own block (as the smoother's estimates);
-    ``gate`` the one pose of a static solve, fitted to the whole recording.
 
     Raises ValueError naming the reason when no fix can be found in the whole recording.
     """
@@ -266,14 +263,14 @@ def batch_refine(recording, rig, block=None, static=False, init_window=4.0, trac
                                  MotionDensity(noise.rotation_per_sqrt_second, noise.position_per_sqrt_second))
         solved = _chain(stack, keys, blocks, rotation, position, density)
         solved = _without_misfits(stack, solved, keys)
-    estimates = _checked_estimates(stack, solved, blocks, keys, static, covariances, gate, block_gate)
+    estimates = _checked_estimates(stack, solved, blocks, keys, static, covariances, gate)
     continuity = ContinuityGate(rig.robot)
     estimates = [continuity.judge(e) for e in estimates]
     sigmas = None if density is None else np.array([density.rotation, density.position])
     return BatchResult(estimates, account, init, count, solved.iterations, solved.error, sigmas)
 
 
-def _checked_estimates(stack, solved, blocks, keys, static, covariances, gate, block_gate):
+def _checked_estimates(stack, solved, blocks, keys, static, covariances, gate):
     """An Estimate per block with its marginal covariance (scaled by max(1, χ²/dof)) and its quality."""
     unique = stack.unique_keys
     marginals = gtsam.Marginals(solved.linearized, solved.values)
@@ -288,7 +285,7 @@ def _checked_estimates(stack, solved, blocks, keys, static, covariances, gate, b
         verdicts = [verdict] * len(blocks)
     else:
         reported = [inflated(covariance[key], c, rows) for key, c, rows in zip(keys, chi2, stack.rows)]
-        verdicts = [assess_estimate(c, rows, np.linalg.inv(cov), b.n_configurations, b.dropped, block_gate)
+        verdicts = [assess_estimate(c, rows, np.linalg.inv(cov), b.n_configurations, b.dropped, gate)
                     for c, rows, cov, b in zip(chi2, stack.rows, reported, blocks)]
         verdicts = [(q, r if active else f"{r}; no pose fits the block, its factors were left out of the chain")
                     for (q, r), active in zip(verdicts, stack.active)]

@@ -28,10 +28,9 @@ class QualityGate:
 # One block's estimate (the smoother's, a chain pose of the batch). Under the realistic error
 # budget a block's χ²/dof is 4.5 at the median and 108 at p99 (residuals are rig errors the noise
 # model leaves out); the two smoother estimates > 15 mm off in 6,000 had 77 and 155
-# (benchmarks/bench_quality.py). Above 150, 0.5 % of accurate estimates fail. A sensor turning
-# 2°/s moves within a block, which the static-block model does not allow for: about a third of
-# its blocks fail (issue 10 models the motion). A pose fitted to a whole recording (the static
-# batch) averages every block and keeps ``QualityGate()``'s 1000.
+# (benchmarks/bench_quality.py). Above 150, 0.5 % of accurate estimates fail. The batch keeps
+# ``QualityGate()``'s 1000: its chain is smoothed over the whole recording, and at 150 a quarter
+# of the blocks of a sensor turning 2°/s (accurate to 3 mm) would fail on the in-block motion.
 BLOCK_GATE = QualityGate(max_reduced_chi2=150.0)
 
 
