@@ -541,10 +541,16 @@ def wait_for_rows(path, rows, process, timeout=120.0):
     raise AssertionError(f"{path} did not reach {rows} rows within {timeout} s")
 
 
-def test_a_real_double_ctrl_c_keeps_the_estimates_and_the_record(tmp_path):
+def long_recorded_session(tmp_path):
+    """A 600 s emulated ``magfg live`` writing an estimate CSV and a record: (process, csv, record)."""
     out, rec = tmp_path / "est.csv", tmp_path / "rec.h5"
     process = magfg_live("--emulate", "--seconds", "600", "--method", "ekf", "--out", str(out),
                          "--record", str(rec), "--quiet")
+    return process, out, rec
+
+
+def test_a_real_double_ctrl_c_keeps_the_estimates_and_the_record(tmp_path):
+    process, out, rec = long_recorded_session(tmp_path)
     try:
         wait_for_rows(out, 3, process)
         process.send_signal(signal.SIGINT)
@@ -561,9 +567,7 @@ def test_a_real_double_ctrl_c_keeps_the_estimates_and_the_record(tmp_path):
 
 
 def test_sigkill_leaves_a_readable_estimate_csv_and_record(tmp_path):
-    out, rec = tmp_path / "est.csv", tmp_path / "rec.h5"
-    process = magfg_live("--emulate", "--seconds", "600", "--method", "ekf", "--out", str(out),
-                         "--record", str(rec), "--quiet")
+    process, out, rec = long_recorded_session(tmp_path)
     try:
         wait_for_rows(out, 4, process)
     finally:

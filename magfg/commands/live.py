@@ -13,7 +13,7 @@ import time
 import numpy as np
 
 from magfg.calibration.sensors import CalibrationError, load_calibration
-from magfg.commands.arguments import output_file
+from magfg.commands.arguments import output_file, positive
 from magfg.drivers import open_bus
 from magfg.io.estimates import EstimateCsvWriter
 from magfg.io.recording_writer import RecordingWriter
@@ -32,16 +32,6 @@ from magfg.io.recording import RecordingError, read_recording
 from magfg.core.rig import load_rig
 
 DEFAULT_EMULATED_SECONDS = 20.0
-
-
-def _positive(text):
-    value = float(text)
-    if not value > 0:
-        raise ValueError(text)
-    return value
-
-
-_positive.__name__ = "positive number"
 
 
 def _rate(text):
@@ -67,7 +57,7 @@ def configure(parser):
     mode.add_argument("--emulate", action="store_true",
                       help="emulated chips driven by the simulator's physics (random static pose, random EPM motion)")
     mode.add_argument("--bus", type=int, metavar="N", help="real sensors on /dev/i2c-N")
-    parser.add_argument("--seconds", type=_positive, metavar="S",
+    parser.add_argument("--seconds", type=positive, metavar="S",
                         help=f"run time in s (default {DEFAULT_EMULATED_SECONDS:g} with --emulate, else until Ctrl-C)")
     parser.add_argument("--fault-rate", type=_rate, default=0.0, metavar="F",
                         help="--emulate: probability of each fault kind: NACK per transfer, CRC error per frame, "
@@ -78,14 +68,14 @@ def configure(parser):
                         help="--bus: EPM poses from stdin (default), udp:PORT (127.0.0.1) or recording:FILE (docs/live.md)")
     parser.add_argument("--method", choices=ONLINE_METHODS, default="smoother", help="estimator (default smoother)")
     parser.add_argument("--block", type=int, default=rig.block, help=f"samples per update (default {rig.block})")
-    parser.add_argument("--lag", type=_positive, help="smoother window in s (default the smoother's)")
+    parser.add_argument("--lag", type=positive, help="smoother window in s (default the smoother's)")
     parser.add_argument("--out", metavar="EST.csv", help="estimate CSV to write (t,x,y,z,qw,qx,qy,qz, covariance)")
     parser.add_argument("--record", metavar="REC.h5", help="record the session (paired samples; truth when emulating)")
     parser.add_argument("--calibration", metavar="cal.toml", help="sensor calibration to apply (magfg calibrate)")
     parser.add_argument("--queue-size", type=int, default=256, help="readings buffered between reader and solver (default 256)")
-    parser.add_argument("--epm-tolerance", type=_positive, default=PairingSettings.epm_tolerance, metavar="S",
+    parser.add_argument("--epm-tolerance", type=positive, default=PairingSettings.epm_tolerance, metavar="S",
                         help=f"largest time from a reading to the EPM poses used (default {PairingSettings.epm_tolerance:g} s)")
-    parser.add_argument("--imu-tolerance", type=_positive, default=PairingSettings.imu_tolerance, metavar="S",
+    parser.add_argument("--imu-tolerance", type=positive, default=PairingSettings.imu_tolerance, metavar="S",
                         help=f"largest time between paired Hall and IMU readings (default {PairingSettings.imu_tolerance:g} s)")
     parser.add_argument("--imu-address", type=_address, default=0x6A, help="--bus: LSM6DS3 address (default 0x6A)")
     parser.add_argument("--mag-address", type=_address, default=0x0C, help="--bus: MLX90395 address (default 0x0C)")

@@ -6,15 +6,16 @@ eigenvalues of the pose information matrix Λ (6, 6, in ξ = [ω, v], 1/rad² an
 scaled by the largest standard deviations a usable pose may have,
 D Λ D with D = diag(σ_rot_max · 1₃, σ_pos_max · 1₃): an eigenvalue below 1 is a pose
 direction the data determine worse than that, so the estimate is ``unobservable``.
-The reported covariance is scaled by max(1, χ²/dof) (``inflated``). Continuity (``ContinuityGate``): an estimate that moved faster than the robot can since
-the last ok one is ``poor_fit``, whatever its own fit.
+The reported covariance is scaled by max(1, χ²/dof) (``inflated``). Continuity
+(``ContinuityGate``): an estimate that moved faster than the robot can since the last ok
+one is ``poor_fit``, whatever its own fit.
 """
 
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.spatial.transform import Rotation
 
+from factors.lie import so3_log
 from magfg.core.estimate import NO_DATA, OK, OUTLIER_REJECTED, POOR_FIT, UNOBSERVABLE
 
 
@@ -179,7 +180,7 @@ class ContinuityGate:
             if distance > reach:
                 return (f"implausible motion: {1e3 * distance:.1f} mm in {dt:.2f} s since the last ok estimate "
                         f"(the robot moves at most {1e3 * self.robot.max_speed:g} mm/s)")
-        turn = np.linalg.norm(Rotation.from_matrix(np.asarray(previous.rotation).T @ estimate.rotation).as_rotvec())
+        turn = np.linalg.norm(so3_log(np.asarray(previous.rotation).T @ estimate.rotation))
         sigma = np.hypot(_rotation_sigma(previous), _rotation_sigma(estimate))
         reach = self.robot.max_angular_speed * dt + CONTINUITY_SIGMAS * sigma + CONTINUITY_FLOOR_ROTATION
         if turn > reach:
