@@ -32,7 +32,7 @@ from dataclasses import dataclass, field as dataclass_field
 
 import numpy as np
 
-from factors.dipole import MU0_OVER_4PI, SingularFieldError
+from factors.dipole import MU0_OVER_4PI, SingularFieldError, summed_field_world
 
 SURFACE_MARGIN = 1e-9  # radii; closer than this to a magnet's surface (or inside) the field is refused
 # Bulirsch's stopping test on the arithmetic-geometric mean (AGM) of (1, kc) that cel runs:
@@ -126,9 +126,14 @@ def _axial_field(rho, z, h):
     return br_over_rho, bz, dz_br, dz_bz
 
 
+def _inside(rho, z, h):
+    """Which (point, EPM) pairs (ρ, z in radii; h the half-length) are inside or on a magnet."""
+    return (rho <= 1.0 + SURFACE_MARGIN) & (np.abs(z) <= h + SURFACE_MARGIN)
+
+
 def _refuse_inside(rho, z, h):
     """Raise InsideMagnetError if any point (ρ, z in radii; h the half-length) is inside or on a magnet."""
-    inside = (rho <= 1.0 + SURFACE_MARGIN) & (np.abs(z) <= h + SURFACE_MARGIN)
+    inside = _inside(rho, z, h)
     if inside.any():
         i = np.unravel_index(np.flatnonzero(inside)[0], inside.shape)
         raise InsideMagnetError(
@@ -159,8 +164,8 @@ def summed_cylinder_field_world(position, epm_position, epm_axis, epm_moment, ra
     return _summed_field(position, epm_position, epm_axis, epm_moment, *_check_geometry(radius, length))
 
 
-def _summed_field(position, epm_position, epm_axis, epm_moment, radius, length):
-    """``summed_cylinder_field_world`` with radius and length already checked."""
+def _magnet_coordinates(position, epm_position, epm_axis, radius):
+    """Offsets r (..., m, 3) in radii and unit axes of each point from each EPM, the axes' norms."""
     r = np.asarray(position, dtype=float)[..., None, :] - np.asarray(epm_position, dtype=float)
     axis = np.asarray(epm_axis, dtype=float)
     if axis.shape != r.shape:
@@ -169,10 +174,14 @@ def _summed_field(position, epm_position, epm_axis, epm_moment, radius, length):
     axis_norm = np.sqrt(np.einsum("...i,...i->...", axis, axis))
     if axis_norm.min() == 0.0:
         raise ValueError("an EPM magnetisation axis is the zero vector")
-    axis = axis / axis_norm[..., None]
+    return r / radius[..., None], axis / axis_norm[..., None], axis_norm
+
+
+def _summed_field(position, epm_position, epm_axis, epm_moment, radius, length):
+    """``summed_cylinder_field_world`` with radius and length already checked."""
+    r, axis, axis_norm = _magnet_coordinates(position, epm_position, epm_axis, radius)
     # J = μ0 m / (π R² L) in T, and J / R for the gradient.
     polarization = (4.0 * MU0_OVER_4PI) * np.asarray(epm_moment, dtype=float) * axis_norm / (radius * radius * length)
-    r = r / radius[..., None]  # radii
     z = np.einsum("...i,...i->...", r, axis)
     rho_vector = r - z[..., None] * axis
     rho = np.sqrt(np.einsum("...i,...i->...", rho_vector, rho_vector))
@@ -196,20 +205,50 @@ def _summed_field(position, epm_position, epm_axis, epm_moment, radius, length):
     return field.sum(axis=-2), gradient
 
 
+FAR_AWAY = 1e3  # m: where points inside a magnet are sent for the cylinder pass when the dipole stands in
+
+
+def _inside_any_magnet(position, epm_position, epm_axis, radius, length):
+    """(...,) bool: points inside or on at least one of the magnets."""
+    r, axis, _ = _magnet_coordinates(position, epm_position, epm_axis, radius)
+    z = np.einsum("...i,...i->...", r, axis)
+    rho = np.linalg.norm(r - z[..., None] * axis, axis=-1)
+    return _inside(rho, z, 0.5 * length / radius).any(axis=-1)
+
+
 @dataclass(frozen=True)
 class CylinderField:
     """Field model of EPMs as solid cylinders of ``radius`` and ``length`` (m), axially magnetised.
 
     Called like ``factors.dipole.summed_field_world``: (position, epm_position, epm_axis,
     epm_moment) → field (..., 3) T, gradient (..., 3, 3) T/m, world frame.
+
+    inside: "raise" refuses points inside or on a magnet (``InsideMagnetError``); "dipole"
+    gives them the point dipole's field instead. No sensor is ever inside a magnet, but an
+    optimizer's trial step can be: the stand-in keeps its cost finite (and large, far from
+    the data), so the step is rejected rather than the solve aborted. Estimators use "dipole".
     """
 
     radius: float
     length: float
+    inside: str = "raise"
     _checked: tuple = dataclass_field(init=False, repr=False, compare=False)
 
     def __post_init__(self):
+        if self.inside not in ("raise", "dipole"):
+            raise ValueError(f"inside must be 'raise' or 'dipole', got {self.inside!r}")
         object.__setattr__(self, "_checked", _check_geometry(self.radius, self.length))
 
     def __call__(self, position, epm_position, epm_axis, epm_moment):
-        return _summed_field(position, epm_position, epm_axis, epm_moment, *self._checked)
+        try:
+            return _summed_field(position, epm_position, epm_axis, epm_moment, *self._checked)
+        except InsideMagnetError:
+            if self.inside == "raise":
+                raise
+        position = np.asarray(position, dtype=float)
+        inside = _inside_any_magnet(position, epm_position, epm_axis, *self._checked)
+        outside_position = np.where(inside[..., None], FAR_AWAY, position)
+        field, gradient = _summed_field(outside_position, epm_position, epm_axis, epm_moment, *self._checked)
+        dipole_field, dipole_gradient = summed_field_world(position, epm_position, epm_axis, epm_moment)
+        return (np.where(inside[..., None], dipole_field, field),
+                np.where(inside[..., None, None], dipole_gradient, gradient))

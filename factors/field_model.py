@@ -12,14 +12,14 @@ from factors.dipole import summed_field_world
 FIELD_MODELS = ("dipole", "cylinder")
 
 
-def make_field_model(name, radius=None, length=None):
+def make_field_model(name, radius=None, length=None, inside="raise"):
     """The field model called ``name``: "dipole" (point dipole at each EPM centre) or
     "cylinder" (exact field of a solid, axially magnetised cylinder of ``radius`` and
-    ``length`` in m, centred on the EPM position)."""
+    ``length`` in m, centred on the EPM position; ``inside`` as in ``CylinderField``)."""
     if name == "dipole":
         return summed_field_world
     if name == "cylinder":
         if radius is None or length is None:
             raise ValueError("the cylinder field model needs the magnets' radius and length (m)")
-        return CylinderField(float(radius), float(length))
+        return CylinderField(float(radius), float(length), inside)
     raise ValueError(f"unknown field model {name!r}; choose one of {', '.join(FIELD_MODELS)}")
