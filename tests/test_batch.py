@@ -39,12 +39,12 @@ def test_stacked_blocks_linearize_as_the_gtsam_block_factors(rig):
     assert [b.n_configurations for b in blocks] == [14, 20, 20] and blocks[2].accel_count == 0
     noise = graph_noise(rig)
     keys = [gtsam.symbol("x", i) for i in range(3)]
-    stack = StackedBlocks(blocks, keys, recording.epm_moment, noise, rig.up_world)
+    stack = StackedBlocks(blocks, keys, recording.epm_moment, noise, rig.up_world, field_model=rig.field_model)
     graph = gtsam.NonlinearFactorGraph()
     values = gtsam.Values()
     R0, p0 = truth_at(recording, np.array([b.t for b in blocks]))
     for i, (key, b) in enumerate(zip(keys, blocks)):
-        for factor in block_factors(key, b, recording.epm_moment, noise, rig.up_world):
+        for factor in block_factors(key, b, recording.epm_moment, noise, rig.up_world, field_model=rig.field_model):
             graph.add(factor)
         values.insert(key, gtsam.Pose3(gtsam.Rot3(R0[i] @ so3_exp([0.02, -0.01, 0.03 * i])), p0[i] + [2e-3, -1e-3, 1e-3]))
     ours, theirs = stack.linearize(values), graph.linearize(values)

@@ -83,5 +83,5 @@ def test_an_all_zero_accelerometer_block_leaves_gravity_out_without_nan(rig, bas
     block = make_block(list(replace(base, accel=accel).samples())[:20])
     assert block.up_sensor is None and block.accel_count == 0
     assert block.n_configurations == 20
-    factors = block_factors(0, block, base.epm_moment, graph_noise(rig), rig.up_world)
+    factors = block_factors(0, block, base.epm_moment, graph_noise(rig), rig.up_world, field_model=rig.field_model)
     assert [f.dim() for f in factors] == [60]  # the field rows only: no gravity factor

@@ -15,6 +15,7 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
+from magfg.core.rig import load_rig
 from magfg.calibration.sensors import load_calibration
 from magfg.cli import COMMANDS, main
 from magfg.commands import calibrate, study
@@ -183,7 +184,7 @@ def test_study_size_options_override_the_params(argv, quick):
     study.configure(parser)
     args = parser.parse_args(argv + (["--quick"] if quick else []))
     module = study.STUDIES[argv[0]]
-    params = study.params_for(module, args)
+    params = study.params_for(module, args, load_rig())
     given = dict(zip(argv[1::2], argv[2::2]))
     for flag, text in given.items():
         if flag in study.SIZE_OPTIONS:

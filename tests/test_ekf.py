@@ -50,8 +50,8 @@ def paper_gain_update(rig, R, p, P, accel, mag, epm_position, epm_axis, moment):
     """One update exactly as the paper writes it: S = HPHᵀ + R, K = PHᵀS⁻¹, P̄ = P − KSKᵀ."""
     _, Q = paper_covariances(rig.ekf)
     P = P + Q
-    norm, J_norm = field_norm(R, p, epm_position, epm_axis, moment)
-    field, J_field = field_in_sensor(R, p, epm_position, epm_axis, moment)
+    norm, J_norm = field_norm(R, p, epm_position, epm_axis, moment, rig.field_model)
+    field, J_field = field_in_sensor(R, p, epm_position, epm_axis, moment, rig.field_model)
     up, J_up = gravity_direction(R, rig.up_world)
     g = accel.mean(axis=0)
     y = np.concatenate([np.linalg.norm(mag, axis=1), mag.ravel(), g / np.linalg.norm(g)])
@@ -113,8 +113,10 @@ def test_innovation_chi2_is_the_blocks_misfit_at_the_predicted_pose(rig):
         block = slice(k * n, (k + 1) * n)
         accel, mag = recording.accel[block], recording.mag[block]
         ekf.update(accel[None], mag[None], recording.epm_position[block], recording.epm_axis[block])
-        norm, _ = field_norm(R, p, recording.epm_position[block], recording.epm_axis[block], recording.epm_moment)
-        field, _ = field_in_sensor(R, p, recording.epm_position[block], recording.epm_axis[block], recording.epm_moment)
+        norm, _ = field_norm(R, p, recording.epm_position[block], recording.epm_axis[block], recording.epm_moment,
+                             rig.field_model)
+        field, _ = field_in_sensor(R, p, recording.epm_position[block], recording.epm_axis[block], recording.epm_moment,
+                                   rig.field_model)
         up, _ = gravity_direction(R, rig.up_world)
         g = accel.mean(axis=0)
         chi2 = (np.sum((np.linalg.norm(mag, axis=1) - norm) ** 2) / rig.ekf.r_field_norm

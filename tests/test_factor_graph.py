@@ -128,7 +128,7 @@ def test_python_driven_lm_converges_from_a_random_start(rig):
     blocks = blocks_of(recording, 20)
     graph = gtsam.NonlinearFactorGraph()
     for b in blocks:
-        for f in block_factors(0, b, recording.epm_moment, graph_noise(rig), rig.up_world):
+        for f in block_factors(0, b, recording.epm_moment, graph_noise(rig), rig.up_world, field_model=rig.field_model):
             graph.add(f)
     R, p = truth(recording)
     start = gtsam.Values()

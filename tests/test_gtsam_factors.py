@@ -84,9 +84,9 @@ def test_stacked_and_per_configuration_factors_linearize_identically(rig, scene,
                   up_sensor=s["R"].T @ rig.up_world, accel_count=5)
     stacked = gtsam.NonlinearFactorGraph()
     single = gtsam.NonlinearFactorGraph()
-    for f in block_factors(KEY, block, s["moment"], noise, rig.up_world, stacked=True, with_norm=with_norm):
+    for f in block_factors(KEY, block, s["moment"], noise, rig.up_world, field_model=rig.field_model, stacked=True, with_norm=with_norm):
         stacked.add(f)
-    for f in block_factors(KEY, block, s["moment"], noise, rig.up_world, stacked=False, with_norm=with_norm):
+    for f in block_factors(KEY, block, s["moment"], noise, rig.up_world, field_model=rig.field_model, stacked=False, with_norm=with_norm):
         single.add(f)
     assert stacked.size() == 2 and single.size() == (10 if with_norm else 5) + 1
     H_stacked = stacked.linearize(s["values"]).hessian()

@@ -48,7 +48,7 @@ def test_noise_free_readings_invert_to_the_truth_with_the_models(rig):
     recording = simulate(SimulationSpec(n_epms=3, seconds=4, seed=3, motion=MotionSpec("drift", 1e-3, 0.1)))
     R = truth_rotations(recording)
     field, _ = field_in_sensor(R, recording.truth_position, recording.epm_position, recording.epm_axis,
-                               recording.epm_moment)
+                               recording.epm_moment, rig.true_field_model)
     noise_bound = 5 * rig.magnetometer.noise + rig.magnetometer.lsb
     ok = ~recording.mag_saturated
     assert np.max(np.abs(recording.mag[ok] - field[ok])) < noise_bound

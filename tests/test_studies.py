@@ -8,6 +8,7 @@ import json
 import numpy as np
 import pytest
 
+from magfg.core.rig import load_rig
 from magfg.estimators.ekf import PaperEKF
 from magfg.sim.sensor_model import read_sensors
 from magfg.sim.sensor_motion import MotionSpec, random_pose
@@ -219,6 +220,6 @@ def test_study_command_runs_observability_and_checks_its_options(tmp_path):
     summary = json.loads((tmp_path / "summary.json").read_text())
     assert summary["rank_by_n"] == {"1": 5, "2": 6, "5": 6}
     with pytest.raises(ValueError, match="unknown error budget"):
-        study_command.params_for(observer, parser.parse_args(["observer", "--out", "x", "--errors", "bogus"]))
-    overridden = study_command.params_for(observer10k, parser.parse_args(["observer10k", "--out", "x", "--poses", "7"]))
+        study_command.params_for(observer, parser.parse_args(["observer", "--out", "x", "--errors", "bogus"]), load_rig())
+    overridden = study_command.params_for(observer10k, parser.parse_args(["observer10k", "--out", "x", "--poses", "7"]), load_rig())
     assert overridden.poses == 7 and overridden.iterations == observer10k.Params().iterations

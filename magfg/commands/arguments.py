@@ -82,3 +82,16 @@ def refuse_inapplicable(options, chosen, choice_option):
     for flag, (value, applies_to) in options.items():
         if value is not None and chosen not in applies_to:
             raise ValueError(f"{flag} applies to {choice_option} {' or '.join(applies_to)} only, not {chosen}")
+
+
+def add_rig_option(parser):
+    """--rig RIG.toml: the rig description to use instead of the shipped data/rig.toml."""
+    parser.add_argument("--rig", metavar="RIG.toml", default=None,
+                        help="rig description (default: the shipped data/rig.toml; see data/README.md)")
+
+
+def rig_from_args(args):
+    """The rig --rig names (the shipped one without it); a bad file is a ValueError naming it."""
+    from magfg.core.rig import load_rig  # here: --help need not load numpy
+
+    return load_rig(getattr(args, "rig", None))

@@ -13,7 +13,7 @@ import time
 import numpy as np
 
 from magfg.calibration.sensors import CalibrationError, load_calibration
-from magfg.commands.arguments import output_file, positive
+from magfg.commands.arguments import add_rig_option, output_file, positive, rig_from_args
 from magfg.drivers import open_bus
 from magfg.io.estimates import EstimateCsvWriter
 from magfg.io.recording_writer import RecordingWriter
@@ -80,6 +80,7 @@ def configure(parser):
     parser.add_argument("--imu-address", type=_address, default=0x6A, help="--bus: LSM6DS3 address (default 0x6A)")
     parser.add_argument("--mag-address", type=_address, default=0x0C, help="--bus: MLX90395 address (default 0x0C)")
     parser.add_argument("--quiet", action="store_true", help="no live status line (warnings are still shown)")
+    add_rig_option(parser)
 
 
 def _check_args(args, rig):
@@ -207,8 +208,8 @@ def _output_lines(args, outputs, truth):
 
 def run(args, clock=None):
     """The command; ``clock`` (a ``magfg.emulation.SimClock``) runs it as a deterministic simulation."""
-    rig = load_rig()
     try:
+        rig = rig_from_args(args)
         _check_args(args, rig)
         calibration = load_calibration(args.calibration) if args.calibration else None
         sensors, source, moment, truth, seconds, text = _setup(args, rig)

@@ -3,7 +3,7 @@
 import sys
 import time
 
-from magfg.commands.arguments import output_file, positive, positive_int, refuse_inapplicable
+from magfg.commands.arguments import add_rig_option, output_file, positive, positive_int, refuse_inapplicable, rig_from_args
 from magfg.core.estimate import quality_summary
 from magfg.estimators.batch import batch_refine
 from magfg.io.estimates import write_estimates_csv
@@ -30,11 +30,12 @@ def configure(parser):
                         help="batch only: the sensor did not move (tight pose chain)")
     parser.add_argument("--out", help="estimate CSV to write (t,x,y,z,qw,qx,qy,qz, covariance)")
     parser.add_argument("--quiet", action="store_true", help="no progress bar")
+    add_rig_option(parser)
 
 
-def localize(recording, method, block, lag=None, static=False, progress=True):
-    """Estimates, the sample account and notes (lines) for ``recording``."""
-    rig = load_rig()
+def localize(recording, method, block, lag=None, static=False, progress=True, rig=None):
+    """Estimates, the sample account and notes (lines) for ``recording`` on ``rig`` (default: the shipped one)."""
+    rig = rig or load_rig()
     if method == "batch":
         result = batch_refine(recording, rig, block=block, static=static)
         notes = [f"fix from the first {result.init_blocks} block(s) ({result.init.configurations} configurations), "
@@ -62,10 +63,11 @@ def check_args(args):
 
 def run(args):
     check_args(args)
+    rig = rig_from_args(args)
     recording = read_recording(args.recording)
     start = time.perf_counter()
     estimates, account, notes = localize(recording, args.method, args.block, lag=args.lag, static=bool(args.static),
-                                         progress=not args.quiet)
+                                         progress=not args.quiet, rig=rig)
     elapsed = time.perf_counter() - start
     if args.out is not None:
         write_estimates_csv(args.out, estimates)

@@ -2,7 +2,9 @@
 
 import numpy as np
 
-from magfg.commands.arguments import finite, non_negative, output_file, positive, refuse_inapplicable
+from magfg.commands.arguments import (add_rig_option, finite, non_negative, output_file, positive, positive_int,
+                                     refuse_inapplicable, rig_from_args)
+from factors.field_model import FIELD_MODELS
 from magfg.io.recording import write_recording
 from magfg.core.rig import load_rig
 from magfg.sim.sensor_motion import MOTIONS, MotionSpec
@@ -15,6 +17,7 @@ MOTION_OPTIONS = {
     "--drift-rate": ("angular_velocity", np.pi / 180.0, "DEG_PER_S", non_negative, "angular speed in deg/s", "drift"),
     "--spike-size": ("spike_size", 1e-3, "MM", non_negative, "excursion in mm", "spike"),
     "--spike-duration": ("spike_duration", 1.0, "S", positive, "duration in s", "spike"),
+    "--poses": ("poses", 1, "K", positive_int, "number of static poses visited in turn", "poses"),
 }
 
 
@@ -32,6 +35,12 @@ def configure(parser):
                             help=f"{motion} only: {text} (default {getattr(defaults, field) / si:g})")
     parser.add_argument("--errors", choices=sorted(rig.error_budgets), default="none",
                         help="error budget from rig.toml (default none: noise only)")
+    parser.add_argument("--rig-seed", type=int, default=None, metavar="N",
+                        help="seed of the rig errors alone, so recordings with the same N share one physical rig "
+                             "(default: drawn from --seed)")
+    parser.add_argument("--field-model", choices=FIELD_MODELS, default=None,
+                        help=f"EPM field of the truth (default: the rig file's, {rig.epm.field_model})")
+    add_rig_option(parser)
     parser.add_argument("--position", type=finite, nargs=3, metavar=("X", "Y", "Z"),
                         help="sensor position in m, world frame (default random in the workspace)")
 
@@ -44,16 +53,20 @@ def spec_from_args(args):
                  if getattr(args, field) is not None}
     return SimulationSpec(
         n_epms=args.epms, seconds=args.seconds, rate=args.rate, seed=args.seed,
-        motion=MotionSpec(kind=args.motion, **overrides), errors=args.errors,
+        motion=MotionSpec(kind=args.motion, **overrides), errors=args.errors, rig_seed=args.rig_seed,
+        field_model=args.field_model,
         position=None if args.position is None else np.array(args.position),
     )
 
 
 def run(args):
     output_file(args.out, "out")
-    recording = simulate(spec_from_args(args))
+    rig = rig_from_args(args)
+    spec = spec_from_args(args)
+    rig.error_budget(spec.errors)  # a --rig file without the budget fails here, by name
+    recording = simulate(spec, rig)
     write_recording(args.out, recording)
     saturated = int(np.count_nonzero(recording.mag_saturated))
     print(f"wrote {args.out}: {recording.n_samples} samples at {args.rate:g} Hz, {recording.n_epms} EPMs, "
-          f"motion {args.motion}, errors {args.errors}, {saturated} saturated magnetometer samples")
+          f"motion {args.motion}, errors {args.errors}, field model {recording.attrs['field_model']}, {saturated} saturated magnetometer samples")
     return 0

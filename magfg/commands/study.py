@@ -8,8 +8,7 @@ Chunk results are cached under DIR/cache, so a rerun or an interrupted run is ch
 import dataclasses
 import time
 
-from magfg.commands.arguments import output_folder, refuse_inapplicable
-from magfg.core.rig import load_rig
+from magfg.commands.arguments import add_rig_option, output_folder, refuse_inapplicable, rig_from_args
 from magfg.studies import conditioning, motion, observability, observer, observer10k
 from magfg.studies.parallel import BACKENDS, Execution
 from magfg.studies.report import comparison_table
@@ -35,6 +34,7 @@ def _common(parser):
     parser.add_argument("--fresh", action="store_true", help="recompute chunks even if cached")
     parser.add_argument("--no-cache", action="store_true", help="neither read nor write OUT/cache")
     parser.add_argument("--no-progress", action="store_true", help="no progress bars")
+    add_rig_option(parser)
 
 
 # Options that override a study's parameters: flag -> (Params field, type, help). Defaults come from Params.
@@ -79,14 +79,14 @@ def configure(parser):
     command.set_defaults(study_names=list(STUDIES))
 
 
-def params_for(module, args):
+def params_for(module, args, rig):
     """The study's Params: QUICK or full defaults, overridden by the options given."""
     params = module.QUICK if args.quick else module.Params()
     fields = {f.name for f in dataclasses.fields(params)}
     overrides = {k: v for k, v in vars(args).items() if k in fields and v is not None}
     params = dataclasses.replace(params, **overrides)
     if "errors" in fields:
-        load_rig().error_budget(params.errors)  # an unknown budget fails here, not in a worker
+        rig.error_budget(params.errors)  # an unknown budget fails here, not in a worker
     return params
 
 
@@ -106,6 +106,7 @@ def execution_for(args, out):
 
 def run(args):
     out_root = check_args(args)
+    rig = rig_from_args(args)
     single = len(args.study_names) == 1
     execution = execution_for(args, out_root)
     index = ["# magfg paper studies", ""]
@@ -113,7 +114,7 @@ def run(args):
         module = STUDIES[name]
         out = out_root if single else out_root / name
         start = time.perf_counter()
-        module.run(params_for(module, args), out, execution)
+        module.run(params_for(module, args, rig), out, execution, rig)
         seconds = time.perf_counter() - start
         print(f"magfg study {name}: {seconds:.1f} s, wrote {out / 'report.md'}")
         index += [f"## [{name}]({name}/report.md) ({seconds:.0f} s)", "", comparison_table(out / "report.md"), ""]

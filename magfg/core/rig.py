@@ -5,12 +5,14 @@ EKF covariances, error budgets — is read from that file; code holds no copies.
 """
 
 import tomllib
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from functools import lru_cache
 from importlib import resources
 from pathlib import Path
 
 import numpy as np
+
+from factors.field_model import FIELD_MODELS, make_field_model
 
 
 @dataclass(frozen=True)
@@ -28,6 +30,7 @@ class EPMSpec:
     """External permanent magnets: moment, size and the planes they move on."""
 
     moment: float  # A·m²
+    field_model: str  # "cylinder" (exact) or "dipole" (the paper's point dipole)
     diameter: float  # m
     length: float  # m
     plane_offset: float  # m outside the workspace face
@@ -109,6 +112,23 @@ class Rig:
         """Unit up direction (3,), world frame: −g/|g|."""
         return -self.gravity_world / np.linalg.norm(self.gravity_world)
 
+    @property
+    def field_model(self):
+        """The EPMs' world-frame field model the estimators use (``factors.field_model``); an
+        optimizer's trial point inside a magnet gets the dipole's field (``CylinderField``)."""
+        return make_field_model(self.epm.field_model, self.epm.diameter / 2.0, self.epm.length, inside="dipole")
+
+    @property
+    def true_field_model(self):
+        """The same model refusing points inside a magnet: the physics a simulator draws from."""
+        return make_field_model(self.epm.field_model, self.epm.diameter / 2.0, self.epm.length)
+
+    def with_field_model(self, name):
+        """This rig with the EPMs' field model replaced by ``name`` ("cylinder" or "dipole")."""
+        if name not in FIELD_MODELS:
+            raise ValueError(f"unknown field model {name!r}; choose one of {', '.join(FIELD_MODELS)}")
+        return replace(self, epm=replace(self.epm, field_model=name))
+
     def error_budget(self, name):
         try:
             return self.error_budgets[name]
@@ -118,11 +138,22 @@ class Rig:
             ) from None
 
 
+class RigFileError(ValueError):
+    """A rig file is missing, not TOML, or lacks or mistypes an entry."""
+
+
+def _field_model_name(name):
+    if name not in FIELD_MODELS:
+        raise RigFileError(f"[epm] field_model = {name!r}; choose one of {', '.join(FIELD_MODELS)}")
+    return name
+
+
 def _read_rig(text):
     raw = tomllib.loads(text)
     e = raw["epm"]
     epm = EPMSpec(
         moment=e["moment"],
+        field_model=_field_model_name(e["field_model"]),
         diameter=e["diameter"],
         length=e["length"],
         plane_offset=e["plane_offset"],
@@ -155,6 +186,18 @@ def rig_file():
 
 @lru_cache(maxsize=None)
 def load_rig(path=None):
-    """Read a rig description; the shipped data/rig.toml by default."""
+    """Read a rig description; the shipped data/rig.toml by default. Raises ``RigFileError``
+    naming the file and the problem."""
     path = Path(path) if path is not None else rig_file()
-    return _read_rig(path.read_text())
+    try:
+        text = path.read_text()
+    except OSError as exc:
+        raise RigFileError(f"rig file {path}: cannot read it ({exc.strerror or exc})") from None
+    try:
+        return _read_rig(text)
+    except tomllib.TOMLDecodeError as exc:
+        raise RigFileError(f"rig file {path}: not valid TOML ({exc})") from None
+    except KeyError as exc:
+        raise RigFileError(f"rig file {path}: missing entry {exc.args[0]!r}") from None
+    except (TypeError, ValueError) as exc:
+        raise RigFileError(f"rig file {path}: {exc}") from None

@@ -241,7 +241,7 @@ def batch_refine(recording, rig, block=None, static=False, init_window=4.0, trac
         raise ValueError(f"no pose fix anywhere in the recording: {init.reason}")
     keys = [gtsam.symbol("x", 0 if static else i) for i in range(len(blocks))]
     noise = graph_noise(rig)
-    stack = StackedBlocks(blocks, keys, recording.epm_moment, noise, rig.up_world)
+    stack = StackedBlocks(blocks, keys, recording.epm_moment, noise, rig.up_world, field_model=rig.field_model)
     density = None
     if static:
         values = gtsam.Values()

@@ -15,7 +15,6 @@ solves instead of a (4n + 3)-square one. Covariances are the paper's Table I, fr
 
 import numpy as np
 
-from factors.dipole import summed_field_world
 from factors.lie import hat, se3_retract
 from magfg.core.estimate import POOR_FIT, Estimate
 from magfg.core.sample import SampleAccount
@@ -101,8 +100,8 @@ class BatchedEKF:
             active = ~self.diverged
             R = np.where(active[:, None, None], R, _EYE3)
             position = np.where(active[:, None], position, 0.0)
-        field_world, gradient_world = summed_field_world(position[:, None, :], epm_position, epm_axis,
-                                                         self.epm_moment)  # (P, n, 3) T, (P, n, 3, 3) T/m
+        field_world, gradient_world = self.rig.field_model(position[:, None, :], epm_position, epm_axis,
+                                                           self.epm_moment)  # (P, n, 3) T, (P, n, 3, 3) T/m
         field = field_world @ R  # sensor frame, Rᵀ B (rows)
         gradient = (gradient_world.reshape(n_poses, n, 9) @ _congruence(R)).reshape(n_poses, n, 3, 3)  # Rᵀ (dB/dp) R
         Hy, weight = self._rows(R, field, gradient, accel, mag, mag_valid, accel_valid)

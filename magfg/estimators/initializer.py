@@ -21,7 +21,6 @@ import numpy as np
 from scipy.optimize import least_squares
 from scipy.stats import qmc
 
-from factors.dipole import summed_field_world
 from factors.models import field_norm
 from magfg.estimators.blocks import merge_blocks
 from magfg.estimators.graph_factors import block_factors
@@ -83,6 +82,7 @@ class GlobalInitializer:
         self.epm_moment = np.asarray(epm_moment, dtype=float)
         self.settings = settings or InitializerSettings()
         self.noise = graph_noise(rig)
+        self.field_model = rig.field_model
         half = rig.workspace_side / 2.0 + CANDIDATE_MARGIN
         sampler = qmc.Halton(d=3, seed=seed)
         self.candidates = qmc.scale(sampler.random(self.settings.candidates), [-half] * 3, [half] * 3)
@@ -103,7 +103,8 @@ class GlobalInitializer:
             return InitResult(False, "unobservable: no usable accelerometer reading in the window", configurations=k)
         positions = self._refined_positions(mag, epm_position, epm_axis)
         graph = gtsam.NonlinearFactorGraph()
-        for factor in block_factors(POSE_KEY, window, self.epm_moment, self.noise, self.rig.up_world):
+        for factor in block_factors(POSE_KEY, window, self.epm_moment, self.noise, self.rig.up_world,
+                                    field_model=self.field_model):
             graph.add(factor)
         solutions = [self._polish(graph, self._orientation(p, mag, epm_position, epm_axis, up), p) for p in positions]
         return self._decide(graph, solutions, k)
@@ -114,7 +115,7 @@ class GlobalInitializer:
         costs = []
         for start in range(0, len(points), chunk):
             p = points[start:start + chunk, None, :]
-            field, _ = summed_field_world(p, epm_position, epm_axis, self.epm_moment)
+            field, _ = self.field_model(p, epm_position, epm_axis, self.epm_moment)
             residual = np.linalg.norm(field, axis=-1) - measured_norm
             costs.append(np.sum(residual**2, axis=-1))
         return np.concatenate(costs)
@@ -132,10 +133,10 @@ class GlobalInitializer:
         identity = np.eye(3)
 
         def residual(p):
-            return (field_norm(identity, p, epm_position, epm_axis, self.epm_moment)[0] - measured_norm) / self.noise.field
+            return (field_norm(identity, p, epm_position, epm_axis, self.epm_moment, self.field_model)[0] - measured_norm) / self.noise.field
 
         def jacobian(p):
-            return field_norm(identity, p, epm_position, epm_axis, self.epm_moment)[1][:, 0, 3:] / self.noise.field
+            return field_norm(identity, p, epm_position, epm_axis, self.epm_moment, self.field_model)[1][:, 0, 3:] / self.noise.field
 
         # From a good candidate LM converges in a few steps; the cap stops it chasing a field no
         # position explains (e.g. all zero: the optimum is at infinity) for hundreds of evaluations.
@@ -143,7 +144,7 @@ class GlobalInitializer:
                 for p0 in chosen]
 
     def _orientation(self, position, mag, epm_position, epm_axis, up):
-        field_world, _ = summed_field_world(position, epm_position, epm_axis, self.epm_moment)
+        field_world, _ = self.field_model(position, epm_position, epm_axis, self.epm_moment)
         k = len(mag)
         # Weigh gravity as k field readings of the window's mean power (at least the noise: an all-zero field).
         power = max(np.mean(np.sum(mag**2, axis=-1)), self.noise.field**2)

@@ -136,7 +136,8 @@ class FixedLagLocalizer:
             key = gtsam.symbol("x", self._key_index)
             self._key_index += 1
             self._newest_factors = block_factors(key, block, self.epm_moment, self.noise, self.rig.up_world,
-                                                 self.settings.stacked, self.settings.with_norm, self.settings.robust)
+                                                 field_model=self.rig.field_model, stacked=self.settings.stacked,
+                                                 with_norm=self.settings.with_norm, robust=self.settings.robust)
             for factor in self._newest_factors:
                 graph.add(factor)
             if self._last_key is not None:

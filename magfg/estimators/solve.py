@@ -79,20 +79,22 @@ class StackedBlocks:
     """The field and gravity factors of many blocks, one Pose3 key each, linearized at once.
 
     blocks: ``magfg.estimators.blocks.Block``s; keys: their pose keys (blocks may share one:
-    the static solve); noise: ``GraphNoise``; extra: a ``NonlinearFactorGraph`` of
+    the static solve); noise: ``GraphNoise``; field_model: the EPMs' world-frame field model
+    (``Rig.field_model``); extra: a ``NonlinearFactorGraph`` of
     GTSAM-native factors on the same keys (linearized by GTSAM, no Python callbacks).
     Blocks with fewer configurations than the largest are padded with zero-weight rows.
     ``active`` (B,) says which blocks' factors enter ``linearize`` (all, unless a caller
     leaves some out); ``whitened`` and ``normal_equations`` evaluate every block.
     """
 
-    def __init__(self, blocks, keys, epm_moment, noise, up_world, extra=None):
+    def __init__(self, blocks, keys, epm_moment, noise, up_world, *, field_model, extra=None):
         count, n, m = len(blocks), max(b.n_configurations for b in blocks), len(epm_moment)
         self.keys = list(keys)
         self.unique_keys = list(dict.fromkeys(self.keys))
         self.epm_moment = np.asarray(epm_moment, dtype=float)
         self.up_world = np.asarray(up_world, dtype=float)
         self.extra = extra
+        self.field_model = field_model
         self.mag = np.zeros((count, n, 3))
         self.epm_position = np.zeros((count, n, m, 3))
         self.epm_position[..., 0] = _FAR
@@ -117,7 +119,7 @@ class StackedBlocks:
         indices) at their poses (B, 3, 3), (B, 3)."""
         weight = self.field_weight[blocks]
         field, J_field = field_in_sensor(rotation[:, None], position[:, None], self.epm_position[blocks],
-                                         self.epm_axis[blocks], self.epm_moment)
+                                         self.epm_axis[blocks], self.epm_moment, self.field_model)
         count = len(rotation)
         residual = ((field - self.mag[blocks]) * weight).reshape(count, -1)
         jacobian = (J_field * weight[..., None]).reshape(count, -1, 6)

@@ -41,6 +41,13 @@ class Recording:
     truth_orientation: np.ndarray | None = None  # (N, 4) quaternion w, x, y, z, world from sensor
     mag_saturated: np.ndarray | None = None  # (N,) bool
     accel_saturated: np.ndarray | None = None  # (N,) bool
+    # A simulated rig's hidden errors (``magfg.core.rig_calibration``), all six or none:
+    truth_rig_epm_position: np.ndarray | None = None  # (m, 3) m, world: true − reported EPM centre
+    truth_rig_epm_axis_rotation: np.ndarray | None = None  # (m, 3, 3): true axis = rotation @ reported
+    truth_rig_moment_scale: np.ndarray | None = None  # (m,): true moment / reported
+    truth_rig_hall_matrix: np.ndarray | None = None  # (3, 3): raw Hall = matrix @ B_sensor + offset
+    truth_rig_hall_offset: np.ndarray | None = None  # (3,) T, sensor frame
+    truth_rig_accel_bias: np.ndarray | None = None  # (3,) m/s², sensor frame
     attrs: dict = field(default_factory=dict)  # free-form metadata (simulation settings, ...)
 
     @property
@@ -54,6 +61,21 @@ class Recording:
     @property
     def has_truth(self):
         return self.truth_position is not None and self.truth_orientation is not None
+
+    @property
+    def truth_rig(self):
+        """The rig's true errors as a ``RigCalibration`` (simulations), or None."""
+        if self.truth_rig_moment_scale is None:
+            return None
+        from magfg.core.rig_calibration import RigCalibration
+
+        return RigCalibration(**{f: getattr(self, f"truth_rig_{f}") for f in RIG_TRUTH_FIELDS})
+
+    def with_truth_rig(self, calibration):
+        """This recording with ``calibration`` (a ``RigCalibration``) stored as the rig's truth."""
+        from dataclasses import replace
+
+        return replace(self, **{f"truth_rig_{f}": getattr(calibration, f) for f in RIG_TRUTH_FIELDS})
 
     def flags(self, name):
         """Saturation flags (N,) bool, all False where the recording has none."""
@@ -92,6 +114,8 @@ _DATASETS = {
     "mag_saturated": ("flags/mag_saturated", False),
     "accel_saturated": ("flags/accel_saturated", False),
 }
+RIG_TRUTH_FIELDS = ("epm_position", "epm_axis_rotation", "moment_scale", "hall_matrix", "hall_offset", "accel_bias")
+_DATASETS.update({f"truth_rig_{f}": (f"truth/rig/{f}", False) for f in RIG_TRUTH_FIELDS})
 
 
 _FLAG_FIELDS = ("mag_saturated", "accel_saturated")
@@ -253,7 +277,13 @@ def _validate(rec, source):
         "accel": (n, 3), "mag": (n, 3), "epm/position": (n, m, 3), "epm/axis": (n, m, 3),
         "gyro": (n, 3), "truth/position": (n, 3), "truth/orientation": (n, 4),
         "flags/mag_saturated": (n,), "flags/accel_saturated": (n,),
+        "truth/rig/epm_position": (m, 3), "truth/rig/epm_axis_rotation": (m, 3, 3), "truth/rig/moment_scale": (m,),
+        "truth/rig/hall_matrix": (3, 3), "truth/rig/hall_offset": (3,), "truth/rig/accel_bias": (3,),
     }
+    present = [f for f in RIG_TRUTH_FIELDS if getattr(rec, f"truth_rig_{f}") is not None]
+    if present and len(present) != len(RIG_TRUTH_FIELDS):
+        missing = [f"truth/rig/{f}" for f in RIG_TRUTH_FIELDS if f not in present]
+        _fail(source, missing[0], f"is missing while truth/rig/{present[0]} is present: the rig truth is all six or none")
     for name, (h5path, _) in _DATASETS.items():
         value = getattr(rec, name)
         if value is None or h5path in ("t", "epm/moment"):

@@ -2,7 +2,8 @@
 
 ``EmulatedRig`` is drawn in the main process (``draw_emulated_rig``) and sent to the reader
 process, where ``Physics`` gives the chips ``truth(t) -> (field_sensor_T, specific_force_sensor_mps2,
-angular_rate_sensor_radps)`` at monotonic time t: the dipole field of the EPMs at their
+angular_rate_sensor_radps)`` at monotonic time t: the field of the EPMs (the rig's model, the
+exact cylinder by default) at their
 interpolated pose (as the pairer interpolates it) rotated into the sensor frame, gravity's
 specific force, zero rotation, plus the rig's sensor noise. The EPM source releases the
 same path's poses at run times ``path_t``.
@@ -12,7 +13,6 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from factors.dipole import summed_field_world
 from magfg.live.readings import EpmPose
 from magfg.live.pairing import interpolate_pose
 
@@ -29,6 +29,7 @@ class EmulatedRig:
     epm_position: np.ndarray  # (N, m, 3) m, world
     epm_axis: np.ndarray  # (N, m, 3), world
     epm_moment: np.ndarray  # (m,) A·m²
+    field_model: object  # the EPMs' world-frame field model (``Rig.true_field_model``)
     gravity: np.ndarray  # (3,) m/s², world
     field_noise: float  # T, standard deviation per axis
     accel_noise: float  # m/s²
@@ -49,6 +50,7 @@ def draw_emulated_rig(rig, n_epms, seconds, seed, fault_rate):
     return EmulatedRig(
         rotation=rotation, position=position, path_t=np.arange(n) / rig.rate,
         epm_position=epm_position, epm_axis=epm_axis, epm_moment=np.full(n_epms, rig.epm.moment),
+        field_model=rig.true_field_model,
         gravity=np.asarray(rig.gravity_world, dtype=float), field_noise=rig.magnetometer.noise,
         accel_noise=rig.imu.accel_noise, gyro_noise=rig.imu.gyro_noise, fault_rate=float(fault_rate), seed=int(seed),
     )
@@ -78,7 +80,7 @@ class Physics:
         e = self.emulated
         run_t = -np.inf if self.t0 is None else t - self.t0
         epm_position, epm_axis = self.epm_at(run_t)
-        field_world, _ = summed_field_world(e.position, epm_position, epm_axis, e.epm_moment)
+        field_world, _ = e.field_model(e.position, epm_position, epm_axis, e.epm_moment)
         noise = self.rng.normal(size=(3, 3))
         return (e.rotation.T @ field_world + e.field_noise * noise[0],
                 self._specific_force + e.accel_noise * noise[1],

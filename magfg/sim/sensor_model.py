@@ -1,36 +1,22 @@
 """What the sensors read: true physics plus the rig's errors, noise, LSB and range.
 
 ``draw_errors`` samples the fixed, unknown-to-the-estimator errors of one recording from
-an error budget (rig.toml [errors.*]); ``read_sensors`` turns true poses and true EPM
+an error budget (rig.toml [errors.*]) as a ``RigCalibration`` (true = corrected(reported)); ``read_sensors`` turns true poses and true EPM
 states into accelerometer and Hall readings, quantized to the LSB and saturated at the
 range, with saturated samples flagged.
 """
 
-from dataclasses import dataclass
-
 import numpy as np
 
-from factors.dipole import summed_field_world
 from factors.lie import so3_exp
-
-
-@dataclass(frozen=True)
-class RigErrors:
-    """One draw of the fixed errors. Reported EPM state = true state − these offsets."""
-
-    epm_position: np.ndarray  # (m, 3) m, world: true − reported
-    epm_axis_rotation: np.ndarray  # (m, 3, 3): true axis = rotation @ reported axis
-    moment_scale: np.ndarray  # (m,): true moment = scale × nominal
-    hall_matrix: np.ndarray  # (3, 3): reading = hall_matrix @ B_sensor + hall_offset
-    hall_offset: np.ndarray  # (3,) T, sensor frame
-    accel_bias: np.ndarray  # (3,) m/s², sensor frame
+from magfg.core.rig_calibration import RigCalibration
 
 
 def draw_errors(budget, n_epms, rng):
-    """Sample ``RigErrors`` from an ``ErrorBudget`` (all zero for the 'none' budget)."""
+    """Sample a rig's hidden errors (a ``RigCalibration``) from an ``ErrorBudget`` (none for 'none')."""
     gain = np.diag(1.0 + budget.hall_gain * rng.normal(size=3))
     misalignment = so3_exp(budget.hall_misalignment * rng.normal(size=3))
-    return RigErrors(
+    return RigCalibration(
         epm_position=budget.epm_position * rng.normal(size=(n_epms, 3)),
         epm_axis_rotation=so3_exp(budget.epm_axis * rng.normal(size=(n_epms, 3))),
         moment_scale=1.0 + budget.moment_spread * rng.normal(size=n_epms),
@@ -51,13 +37,14 @@ def read_sensors(rig, rotation, position, epm_position, epm_axis, epm_moment, er
     """Simulated readings for true poses (N, 3, 3), (N, 3) and reported EPM states.
 
     epm_position (N, m, 3) m and epm_axis (N, m, 3) are what the arms report; the field is
-    computed from the true EPM states implied by ``errors``. Returns a dict with accel
+    computed from the true EPM states implied by ``errors`` with the rig's model
+    (``rig.true_field_model``: the exact cylinder unless the rig says dipole). Returns a dict with accel
     (N, 3) m/s² and mag (N, 3) T in the sensor frame, and their saturation flags.
     """
     true_epm_position = epm_position + errors.epm_position
     true_epm_axis = np.einsum("mij,nmj->nmi", errors.epm_axis_rotation, epm_axis)
     true_moment = epm_moment * errors.moment_scale
-    field_world, _ = summed_field_world(position, true_epm_position, true_epm_axis, true_moment)
+    field_world, _ = rig.true_field_model(position, true_epm_position, true_epm_axis, true_moment)
     field_sensor = np.einsum("nji,nj->ni", rotation, field_world)
     mag_true = field_sensor @ errors.hall_matrix.T + errors.hall_offset
     mag = mag_true + rig.magnetometer.noise * rng.normal(size=mag_true.shape)

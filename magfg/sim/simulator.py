@@ -12,6 +12,9 @@ from magfg.sim.sensor_model import draw_errors, read_sensors
 from magfg.sim.sensor_motion import MotionSpec, random_pose, sensor_trajectory
 
 
+RIG_SEED_STREAM = 7  # keeps the rig-error stream of --rig-seed N apart from the stream of --seed N
+
+
 @dataclass(frozen=True)
 class SimulationSpec:
     """Everything that defines a simulated recording; with ``seed`` it is deterministic."""
@@ -22,13 +25,18 @@ class SimulationSpec:
     seed: int = 0
     motion: MotionSpec = field(default_factory=MotionSpec)
     errors: str = "none"  # an error budget named in rig.toml
+    rig_seed: int | None = None  # seeds the rig errors alone (one physical rig over many recordings); None: ``seed``
+    field_model: str | None = None  # the truth's EPM field model, "cylinder" or "dipole"; None: the rig's
     rotation: np.ndarray | None = None  # (3, 3) world from sensor; None: random
     position: np.ndarray | None = None  # (3,) m, world; None: random in the workspace
 
 
 def simulate(spec, rig=None):
-    """Simulate one recording (with truth) according to ``spec``."""
+    """Simulate one recording (with truth) according to ``spec``; ``rig`` (default: the
+    shipped one) gives the nominal rig, the error budgets and the truth's field model."""
     rig = rig or load_rig()
+    if spec.field_model is not None:
+        rig = rig.with_field_model(spec.field_model)
     rate = spec.rate or rig.rate
     n = int(round(spec.seconds * rate))
     if n < 1:
@@ -41,18 +49,22 @@ def simulate(spec, rig=None):
         rotation0 = np.asarray(spec.rotation, dtype=float)
     if spec.position is not None:
         position0 = np.asarray(spec.position, dtype=float)
-    rotation, position = sensor_trajectory(t, rotation0, position0, spec.motion, rng)
+    rotation, position = sensor_trajectory(t, rotation0, position0, spec.motion, rng, rig)
     epm_moment = np.full(spec.n_epms, rig.epm.moment)
-    errors = draw_errors(rig.error_budget(spec.errors), spec.n_epms, rng)
+    error_rng = rng if spec.rig_seed is None else np.random.default_rng([spec.rig_seed, RIG_SEED_STREAM])
+    errors = draw_errors(rig.error_budget(spec.errors), spec.n_epms, error_rng)
     readings = read_sensors(rig, rotation, position, epm_position, epm_axis, epm_moment, errors, rng)
     attrs = {
         "source": "magfg simulate",
         "seed": spec.seed,
         "motion": spec.motion.kind,
         "errors": spec.errors,
+        "field_model": rig.epm.field_model,
     }
+    if spec.rig_seed is not None:
+        attrs["rig_seed"] = spec.rig_seed
     attrs.update({f"motion_{k}": v for k, v in asdict(spec.motion).items() if k != "kind" and v is not None})
-    return Recording(
+    recording = Recording(
         t=t,
         accel=readings["accel"],
         mag=readings["mag"],
@@ -66,3 +78,4 @@ def simulate(spec, rig=None):
         accel_saturated=readings["accel_saturated"],
         attrs=attrs,
     )
+    return recording.with_truth_rig(errors)

@@ -4,7 +4,8 @@
 same n EPM configurations, without flattening P × n copies of the EPM states and without
 the field gradient the sensor model does not need. It draws its noise in exactly the
 order ``read_sensors`` would on the flattened (pose-major) batch, so the two agree
-reading for reading (tests/test_studies.py checks it).
+reading for reading (tests/test_studies.py checks it). The field is the rig's truth model
+(``Rig.true_field_model``); for the point dipole a component-wise kernel computes it faster.
 
 A ``Scenario`` is everything a batched run needs: truth poses, the EPM path, the fixed
 rig errors and the seed of the sensor noise.
@@ -58,7 +59,7 @@ def read_shared_path(rig, rotation, position, epm_position, epm_axis, epm_moment
 
     rotation (P, 3, 3) or (P, n, 3, 3) world from sensor; position (P, 3) or (P, n, 3) m,
     world; epm_position, epm_axis (n, m, 3) as the arms report them (world); epm_moment
-    (m,) A·m²; errors a ``RigErrors``. Noise is drawn for all P sensors; ``rows`` (index
+    (m,) A·m²; errors a ``RigCalibration`` (the hidden rig errors). Noise is drawn for all P sensors; ``rows`` (index
     array) then selects the sensors to compute, so the noise a sensor gets does not
     depend on which others are computed. Returns accel (R, n, 3) m/s² and mag (R, n, 3)
     T in the sensor frame and their saturation flags (R, n), R = len(rows) or P.
@@ -74,7 +75,13 @@ def read_shared_path(rig, rotation, position, epm_position, epm_axis, epm_moment
     true_epm_position = epm_position + errors.epm_position
     true_epm_axis = np.einsum("mij,nmj->nmi", errors.epm_axis_rotation, epm_axis)
     moment_vector = (np.asarray(epm_moment, dtype=float) * errors.moment_scale)[:, None] * true_epm_axis
-    field_world = _field_components(position, true_epm_position, moment_vector)
+    if rig.epm.field_model == "dipole":
+        field_world = _field_components(position, true_epm_position, moment_vector)
+    else:
+        sensor_position = position[:, None, :] if position.ndim == 2 else position
+        field, _ = rig.true_field_model(sensor_position, true_epm_position, true_epm_axis,
+                                        np.asarray(epm_moment, dtype=float) * errors.moment_scale)
+        field_world = [field[..., i] for i in range(3)]
     field_sensor = np.stack(_to_sensor(rotation, field_world), axis=-1)
     at_rest = [np.full((1, 1), f) for f in -rig.gravity_world]  # specific force at rest, m/s², world
     specific_force = np.stack(_to_sensor(rotation, at_rest), axis=-1)
@@ -99,7 +106,7 @@ class Scenario:
     epm_position: np.ndarray
     epm_axis: np.ndarray
     epm_moment: np.ndarray
-    errors: object  # magfg.sim.sensor_model.RigErrors
+    errors: object  # magfg.core.rig_calibration.RigCalibration, the hidden rig errors
     block: int
     rate: float  # Hz
     noise_seed: int

@@ -94,11 +94,11 @@ def _claims(median, params):
     return out
 
 
-def run(params, out_dir, execution=None):
+def run(params, out_dir, execution=None, rig=None):
     """Run the conditioning study; writes summary.json, two figures and report.md."""
     start = time.perf_counter()
     execution = execution or Execution()
-    rig = load_rig()
+    rig = rig or load_rig()
     keys = [(m, model, draw) for model in MODELS for m in params.m_values for draw in range(params.draws)]
     tasks = [dict(rig=rig, m=m, model=model, draw=draw, seed=params.seed, grid=params.grid, n_values=params.n_values)
              for m, model, draw in keys]

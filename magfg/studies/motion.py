@@ -126,11 +126,11 @@ def _limits(effects):
     return limits
 
 
-def run(params, out_dir, execution=None):
+def run(params, out_dir, execution=None, rig=None):
     """Run the motion study; writes summary.json, motion.png and report.md."""
     start = time.perf_counter()
     execution = execution or Execution()
-    rig = load_rig()
+    rig = rig or load_rig()
     _check(params, rig)
     listed = cases(params)
     base = dict(rig=rig, poses=params.poses, iterations=params.iterations, n_epms=params.n_epms, block=params.block,

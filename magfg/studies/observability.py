@@ -22,7 +22,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.stats import spearmanr
 
-from factors import field_in_sensor, field_norm, gravity_direction, summed_field_world
+from factors import field_in_sensor, field_norm, gravity_direction
 from magfg.core.rig import load_rig
 from magfg.sim.sensor_motion import random_pose
 from magfg.studies.configurations import configurations, independent_configurations
@@ -49,12 +49,13 @@ def codistribution_blocks(rig, rotation, position, epm_position, epm_axis, epm_m
     """Per-configuration rows (..., n, 4, 6) [|B_i|; B_i] and gravity rows (..., 3, 6) of ∇_T O.
 
     rotation (..., 3, 3) world from sensor; position (..., 3) m, world; epm_position and
-    epm_axis (..., n, m, 3) world; epm_moment (m,) A·m². Columns ξ = [ω, v].
+    epm_axis (..., n, m, 3) world; epm_moment (m,) A·m². Columns ξ = [ω, v]. The field is the
+    rig's model (``Rig.field_model``).
     """
     R = np.asarray(rotation, dtype=float)[..., None, :, :]
     p = np.asarray(position, dtype=float)[..., None, :]
-    _, norm_rows = field_norm(R, p, epm_position, epm_axis, epm_moment)  # (..., n, 1, 6)
-    _, field_rows = field_in_sensor(R, p, epm_position, epm_axis, epm_moment)  # (..., n, 3, 6)
+    _, norm_rows = field_norm(R, p, epm_position, epm_axis, epm_moment, rig.field_model)  # (..., n, 1, 6)
+    _, field_rows = field_in_sensor(R, p, epm_position, epm_axis, epm_moment, rig.field_model)  # (..., n, 3, 6)
     _, gravity_rows = gravity_direction(rotation, rig.up_world)  # (..., 3, 6)
     return np.concatenate([norm_rows, field_rows], axis=-2), gravity_rows
 
@@ -91,7 +92,7 @@ def numerical_rank(singular_values, rtol=RANK_RTOL):
 def null_shift(rig, position, epm_position, epm_axis, epm_moment):
     """w_i = ∇B_i⁻¹ (B_i × u) (..., n, 3): world-frame position shift (m per rad) that hides
     a rotation about gravity from configuration i (see the module docstring)."""
-    field_world, gradient = summed_field_world(np.asarray(position)[..., None, :], epm_position, epm_axis, epm_moment)
+    field_world, gradient = rig.field_model(np.asarray(position)[..., None, :], epm_position, epm_axis, epm_moment)
     return np.linalg.solve(gradient, np.cross(field_world, rig.up_world)[..., None])[..., 0]
 
 
@@ -119,7 +120,12 @@ def _vertical_field_axes(rig, position, epm_position, rng):
 
 
 def degenerate_cases(rig, trials, rng):
-    """Constructed n = 2, m = 2 configuration pairs: rank counts and median σ_min/σ_max each."""
+    """Constructed n = 2, m = 2 configuration pairs: rank counts and median σ_min/σ_max each.
+
+    The constructions are identities of the point dipole (e.g. ``_vertical_field_axes``), so
+    they are evaluated with the dipole model whatever the rig's model is.
+    """
+    rig = rig.with_field_model("dipole")
     moment = np.full(2, rig.epm.moment)
     rotation, position = _random_poses(rig, trials, rng)
     first = [independent_configurations(rig, 2, 1, rng) for _ in range(trials)]
@@ -155,7 +161,7 @@ def degeneracy_search(rig, samples, rng):
         ratio = sv[:, -1] / sv[:, 0]
         w = null_shift(rig, position, epm_position, epm_axis, moment)
         disagreement = np.linalg.norm(w[:, 0] - w[:, 1], axis=-1) / np.linalg.norm(w, axis=-1).sum(axis=-1)
-        field_world, _ = summed_field_world(position[:, None, :], epm_position, epm_axis, moment)
+        field_world, _ = rig.field_model(position[:, None, :], epm_position, epm_axis, moment)
         unit = field_world / np.linalg.norm(field_world, axis=-1, keepdims=True)
         tilt = np.degrees(np.arccos(np.clip(np.abs(unit @ rig.up_world), 0.0, 1.0)))  # field vs vertical
         between = np.degrees(np.arccos(np.clip(np.sum(unit[:, 0] * unit[:, 1], axis=-1), -1.0, 1.0)))
@@ -235,10 +241,10 @@ def _plot(output, sweep, search, params):
     output.save_figure(fig, "observability")
 
 
-def run(params, out_dir, execution=None):
+def run(params, out_dir, execution=None, rig=None):
     """Run the observability study; writes summary.json, observability.png, report.md."""
     start = time.perf_counter()
-    rig = load_rig()
+    rig = rig or load_rig()
     rng = np.random.default_rng(params.seed)
     sweep = rank_sweep(rig, params, rng)
     cases = degenerate_cases(rig, max(params.trials // 2, 10), rng)

@@ -88,11 +88,11 @@ def _claims(stats, params):
     return claims
 
 
-def run(params, out_dir, execution=None):
+def run(params, out_dir, execution=None, rig=None):
     """Run the observer sweep; writes summary.json, observer.png and report.md."""
     start = time.perf_counter()
     execution = execution or Execution()
-    rig = load_rig()
+    rig = rig or load_rig()
     cells = [(m, n) for m in params.m_values for n in params.n_values]
     tasks = [dict(rig=rig, m=m, n=n, poses=params.poses, blocks=blocks_for(params.budget, n), seed=params.seed,
                   errors=params.errors) for m, n in cells]

@@ -83,14 +83,14 @@ def _by_angle(converged, angle):
             for i in range(len(bins) - 1)}
 
 
-def run(params, out_dir, execution=None):
+def run(params, out_dir, execution=None, rig=None):
     """Run the 10k study; writes summary.json, observer10k.png, observer10k_why.png, report.md."""
     if params.iterations <= CONVERGED_STEPS:
         raise ValueError(f"iterations must exceed the criterion's {CONVERGED_STEPS} steps, got {params.iterations}")
     if params.poses < 1 or params.chunk < 1:
         raise ValueError(f"poses and chunk must be at least 1, got {params.poses} and {params.chunk}")
     execution = execution or Execution()
-    rig = load_rig()
+    rig = rig or load_rig()
     start = time.perf_counter()
     traces, start_angle = _gather(run_chunks(_chunk, _tasks(rig, params, params.poses, params.iterations), execution,
                                              desc=f"observer10k ({params.poses} poses)"))
