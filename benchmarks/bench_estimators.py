@@ -41,7 +41,8 @@ def position_crb(rig, recording):
     R = Rotation.from_quat(recording.truth_orientation[0], scalar_first=True).as_matrix()
     p = recording.truth_position[0]
     usable = ~recording.mag_saturated
-    _, J = field_in_sensor(R, p, recording.epm_position[usable], recording.epm_axis[usable], recording.epm_moment)
+    _, J = field_in_sensor(R, p, recording.epm_position[usable], recording.epm_axis[usable], recording.epm_moment,
+                           rig.field_model)
     J = J.reshape(-1, 6) / noise.field
     information = J.T @ J
     _, J_up = gravity_direction(R, rig.up_world)
