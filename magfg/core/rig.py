@@ -13,6 +13,8 @@ from pathlib import Path
 import numpy as np
 
 from factors.field_model import FIELD_MODELS, make_field_model
+from factors.lie import so3_exp
+from magfg.core.rig_calibration import RigCalibration
 
 
 @dataclass(frozen=True)
@@ -106,6 +108,8 @@ class Rig:
     error_budgets: dict  # name -> ErrorBudget
     factor_graph_field_relative_error: float  # relative field-model error the factor graph allows for
     robot: RobotLimits
+    calibration: RigCalibration | None = None  # [calibration]: what the estimators undo (None: nominal rig)
+    calibration_field_relative_error: float | None = None  # [calibration] field_relative_error: its residual
 
     @property
     def up_world(self):
@@ -129,6 +133,11 @@ class Rig:
             raise ValueError(f"unknown field model {name!r}; choose one of {', '.join(FIELD_MODELS)}")
         return replace(self, epm=replace(self.epm, field_model=name))
 
+    def with_calibration(self, calibration, field_relative_error=None):
+        """This rig with ``calibration`` (a ``RigCalibration``, or None for the nominal rig) as its
+        [calibration]: e.g. a simulation's true rig errors handed to the estimators (an oracle)."""
+        return replace(self, calibration=calibration, calibration_field_relative_error=field_relative_error)
+
     def error_budget(self, name):
         try:
             return self.error_budgets[name]
@@ -148,6 +157,49 @@ def _field_model_name(name):
     return name
 
 
+CALIBRATION_KEYS = {"field_relative_error", "hall_matrix", "hall_offset", "accel_bias", "epm"}
+CALIBRATION_EPM_KEYS = {"position_offset", "axis_rotation", "moment_scale"}
+
+
+def _unexpected(table, allowed, where):
+    extra = sorted(set(table) - allowed)
+    if extra:
+        raise RigFileError(f"{where} has unknown entr{'y' if len(extra) == 1 else 'ies'} {', '.join(extra)}; "
+                           f"expected {', '.join(sorted(allowed))}")
+
+
+def _read_calibration(table):
+    """(RigCalibration, field_relative_error) from a [calibration] table (see data/README.md)."""
+    try:
+        return _calibration_entries(table)
+    except KeyError as exc:
+        raise RigFileError(f"[calibration] lacks entry {exc.args[0]!r}") from None
+
+
+def _calibration_entries(table):
+    _unexpected(table, CALIBRATION_KEYS, "[calibration]")
+    epms = table["epm"]
+    if not isinstance(epms, list) or not epms:
+        raise RigFileError("[calibration] needs one [[calibration.epm]] table per EPM")
+    for j, epm in enumerate(epms, start=1):
+        _unexpected(epm, CALIBRATION_EPM_KEYS, f"[[calibration.epm]] {j}")
+    rotation_vectors = np.array([e["axis_rotation"] for e in epms], dtype=float)
+    if rotation_vectors.shape != (len(epms), 3):
+        raise RigFileError("[[calibration.epm]] axis_rotation must be a rotation vector of 3 numbers (rad)")
+    error = float(table["field_relative_error"])
+    if not (np.isfinite(error) and error >= 0):
+        raise RigFileError(f"[calibration] field_relative_error must be a finite number ≥ 0, got {error}")
+    calibration = RigCalibration(
+        epm_position=np.array([e["position_offset"] for e in epms], dtype=float),
+        epm_axis_rotation=so3_exp(rotation_vectors),
+        moment_scale=np.array([e["moment_scale"] for e in epms], dtype=float),
+        hall_matrix=np.array(table["hall_matrix"], dtype=float),
+        hall_offset=np.array(table["hall_offset"], dtype=float),
+        accel_bias=np.array(table["accel_bias"], dtype=float),
+    )
+    return calibration, error
+
+
 def _read_rig(text):
     raw = tomllib.loads(text)
     e = raw["epm"]
@@ -164,6 +216,7 @@ def _read_rig(text):
     imu = {k: v for k, v in raw["imu"].items()}
     ekf = dict(raw["ekf"])
     ekf["r_field"] = np.array(ekf["r_field"], dtype=float)
+    calibration, calibration_error = _read_calibration(raw["calibration"]) if "calibration" in raw else (None, None)
     return Rig(
         workspace_side=raw["workspace"]["side"],
         epm=epm,
@@ -176,6 +229,8 @@ def _read_rig(text):
         error_budgets={name: ErrorBudget(name=name, **v) for name, v in raw["errors"].items()},
         factor_graph_field_relative_error=raw["factor_graph"]["field_relative_error"],
         robot=RobotLimits(**raw["robot"]),
+        calibration=calibration,
+        calibration_field_relative_error=calibration_error,
     )
 
 

@@ -27,6 +27,7 @@ import gtsam
 import numpy as np
 
 from factors.lie import se3_retract, so3_log
+from magfg.calibration.apply import corrected_recording
 from magfg.core.estimate import Estimate
 from magfg.core.sample import SampleAccount
 from magfg.estimators.blocks import blocks_of, merge_blocks
@@ -222,8 +223,12 @@ def batch_refine(recording, rig, block=None, static=False, init_window=4.0, trac
                  initializer=None, gate=QualityGate()):
     """Smoothed pose, covariance and quality for every block of ``recording``.
 
-    Raises ValueError naming the reason when no fix can be found in the whole recording.
+    With ``rig.calibration`` the recording is corrected first (``corrected_recording``; an
+    ``initializer`` given must then use the true moments). Raises ValueError naming the reason
+    when no fix can be found in the whole recording, or for a calibration of another EPM count.
     """
+    if rig.calibration is not None:
+        recording = corrected_recording(recording, rig.calibration)
     block = rig.block if block is None else int(block)
     if block < 1:
         raise ValueError(f"block must be at least 1 sample, got {block}")

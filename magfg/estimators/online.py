@@ -4,6 +4,7 @@ import sys
 
 from tqdm import tqdm
 
+from magfg.calibration.apply import corrected_moments
 from magfg.estimators.ekf import PaperEKF
 from magfg.estimators.quality import ContinuityGate
 from magfg.estimators.smoother import FixedLagLocalizer
@@ -31,14 +32,38 @@ class ContinuityChecked:
         return getattr(self.estimator, name)
 
 
+class Calibrated:
+    """An online estimator fed samples corrected by the rig's calibration (``corrected_sample``):
+    it was built with the true moments; the saturation flags stay the raw readings'.
+
+    Every other attribute (``account``, ``status``, …) is the wrapped estimator's.
+    """
+
+    def __init__(self, estimator, calibration):
+        self.estimator, self.calibration = estimator, calibration
+
+    def push(self, sample):
+        return self.estimator.push(self.calibration.corrected_sample(sample))
+
+    def __getattr__(self, name):
+        if name == "estimator":  # not yet set (e.g. while unpickling): no recursion
+            raise AttributeError(name)
+        return getattr(self.estimator, name)
+
+
 def make_online_estimator(method, rig, epm_moment, block=None, lag=None):
-    """An online estimator for ``method``, fed one sample at a time."""
+    """An online estimator for ``method``, fed one sample at a time; with ``rig.calibration``
+    it sees calibrated samples and moments (a calibration for another EPM count is refused)."""
+    if rig.calibration is not None:
+        epm_moment = corrected_moments(rig.calibration, epm_moment)
     if method == "ekf":
         estimator = PaperEKF(rig, epm_moment, block=block)
     elif method == "smoother":
         estimator = FixedLagLocalizer(rig, epm_moment, block=block, lag=lag)
     else:
         raise ValueError(f"unknown method {method!r}; choose one of {ONLINE_METHODS}")
+    if rig.calibration is not None:
+        estimator = Calibrated(estimator, rig.calibration)
     return ContinuityChecked(estimator, rig.robot)
 
 
