@@ -33,7 +33,7 @@ refused, saying how many poses would do.
 """
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import gtsam
 import numpy as np
@@ -41,7 +41,7 @@ import numpy as np
 from factors.lie import hat, so3_exp, so3_log
 from magfg.core.rig_calibration import RigCalibration
 from magfg.estimators.blocks import Block, blocks_of
-from magfg.estimators.initializer import GlobalInitializer
+from magfg.estimators.initializer import GlobalInitializer, InitializerSettings
 from magfg.estimators.noise import graph_noise
 
 DETERMINED_RATIO = 0.5  # posterior σ / prior σ at or below which a parameter (direction) is determined
@@ -53,6 +53,9 @@ SELF_CALIBRATION_GAUGES = 4
 SELF_CALIBRATION_POSES = 3  # measured (tests/test_rig_calibration.py): fewer leave the accel bias or Hall misalignment open
 CHUNK = 500  # samples per factor of a tracked session
 MIN_SAMPLES_PER_POSE = 10  # usable field samples a self-calibration pose needs
+START_FIELD_RELATIVE_ERROR = 0.01  # relative field error the poses' starts allow for (the rig is uncalibrated)
+START_SETTINGS = InitializerSettings(candidates=1024, max_position_sigma=0.02, max_rotation_sigma=math.radians(10.0))
+INIT_SAMPLES = 20  # of them, evenly spread, give the pose its start (the global initializer; its cost grows with them)
 
 
 class CalibrationRefused(ValueError):
@@ -381,7 +384,10 @@ def calibrate_rig(recordings, rig, budget="realistic", poses=None):
     graph = _priors(keys, m, budget)
     values = _initial(keys, m)
     accounts, segments, pose_keys, used = [], [], [], 0
-    initializer = GlobalInitializer(rig, epm_moment)
+    # The poses' starts come from the uncalibrated rig (its field off by up to a few 0.1 %) and
+    # need only be in the joint solve's basin.
+    initializer = GlobalInitializer(replace(rig, factor_graph_field_relative_error=max(
+        rig.factor_graph_field_relative_error, START_FIELD_RELATIVE_ERROR)), epm_moment, START_SETTINGS)
     for recording in recordings:
         account = SampleAccount()
         field_ok, accel_ok = _screened(recording, rig, account)
@@ -393,7 +399,7 @@ def calibrate_rig(recordings, rig, budget="realistic", poses=None):
                 if len(s.mag) < MIN_SAMPLES_PER_POSE:
                     raise CalibrationRefused(f"a pose of the tour has {len(s.mag)} usable field sample(s), fewer "
                                              f"than {MIN_SAMPLES_PER_POSE}; is --poses {poses} the tour's pose count?")
-                init = _initial_pose(initializer, s, rig.block)
+                init = _initial_pose(initializer, s, INIT_SAMPLES)
                 if not init.ok:
                     raise CalibrationRefused(f"a pose of the tour cannot be found from its data: {init.reason}")
                 key = gtsam.symbol("x", len(pose_keys))
@@ -456,8 +462,8 @@ def _refusal(determined, directions, gauges, poses, samples, self_calibration):
     elif per_pose == 0:
         needed = "no number of such poses would: the EPMs must move during the session"
     else:
-        needed = (f"about {math.ceil(wanted / per_pose)} poses like these would (with the EPMs moving during each "
-                  "pose, fewer)")
+        needed = (f"at least {math.ceil(wanted / per_pose)} poses like these would be needed (fewer with the EPMs "
+                  "moving during each pose)")
     return (f"the session determines {determined} of the {directions} rig parameter directions (posterior σ at most "
             f"{DETERMINED_RATIO:g} × the prior's) from {poses} pose(s) and {samples} usable samples; a calibration "
             f"must determine all but the {gauges} that no session can: {needed}")

@@ -176,6 +176,18 @@ def _read_calibration(table):
         raise RigFileError(f"[calibration] lacks entry {exc.args[0]!r}") from None
 
 
+def _array(value, shape, where):
+    """``value`` as a float array of ``shape``, or a RigFileError naming ``where``."""
+    try:
+        array = np.array(value, dtype=float)
+    except (TypeError, ValueError):
+        array = None
+    if array is None or array.shape != shape:
+        raise RigFileError(f"{where} must be {'a number' if not shape else ' × '.join(map(str, shape)) + ' numbers'}, "
+                           f"got {value!r}")
+    return array
+
+
 def _calibration_entries(table):
     _unexpected(table, CALIBRATION_KEYS, "[calibration]")
     epms = table["epm"]
@@ -183,19 +195,18 @@ def _calibration_entries(table):
         raise RigFileError("[calibration] needs one [[calibration.epm]] table per EPM")
     for j, epm in enumerate(epms, start=1):
         _unexpected(epm, CALIBRATION_EPM_KEYS, f"[[calibration.epm]] {j}")
-    rotation_vectors = np.array([e["axis_rotation"] for e in epms], dtype=float)
-    if rotation_vectors.shape != (len(epms), 3):
-        raise RigFileError("[[calibration.epm]] axis_rotation must be a rotation vector of 3 numbers (rad)")
-    error = float(table["field_relative_error"])
+    entry = {key: np.array([_array(e[key], shape, f"[[calibration.epm]] {j} {key}") for j, e in enumerate(epms, 1)])
+             for key, shape in (("position_offset", (3,)), ("axis_rotation", (3,)), ("moment_scale", ()))}
+    error = float(_array(table["field_relative_error"], (), "[calibration] field_relative_error"))
     if not (np.isfinite(error) and error >= 0):
         raise RigFileError(f"[calibration] field_relative_error must be a finite number ≥ 0, got {error}")
     calibration = RigCalibration(
-        epm_position=np.array([e["position_offset"] for e in epms], dtype=float),
-        epm_axis_rotation=so3_exp(rotation_vectors),
-        moment_scale=np.array([e["moment_scale"] for e in epms], dtype=float),
-        hall_matrix=np.array(table["hall_matrix"], dtype=float),
-        hall_offset=np.array(table["hall_offset"], dtype=float),
-        accel_bias=np.array(table["accel_bias"], dtype=float),
+        epm_position=entry["position_offset"],
+        epm_axis_rotation=so3_exp(entry["axis_rotation"]),  # a rotation vector, rad
+        moment_scale=entry["moment_scale"],
+        hall_matrix=_array(table["hall_matrix"], (3, 3), "[calibration] hall_matrix"),
+        hall_offset=_array(table["hall_offset"], (3,), "[calibration] hall_offset"),
+        accel_bias=_array(table["accel_bias"], (3,), "[calibration] accel_bias"),
     )
     return calibration, error
 
