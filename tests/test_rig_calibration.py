@@ -68,6 +68,8 @@ def test_self_calibration_recovers_the_rig_from_eight_poses_and_refuses_two(rig)
     two = replace(session(5, seconds=8.0, poses=2), truth_position=None, truth_orientation=None)
     with pytest.raises(CalibrationRefused, match="at least 3 static poses"):
         calibrate_rig([two], rig, poses=2)
+    with pytest.raises(CalibrationRefused, match="cannot be found from its data|no rig calibration explains"):
+        calibrate_rig([two], rig, poses=3)  # not the tour's pose count: the middle "pose" straddles two
 
 
 def frozen_epms(rig):

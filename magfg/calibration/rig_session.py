@@ -40,6 +40,7 @@ import numpy as np
 
 from factors.lie import hat, so3_exp, so3_log
 from magfg.core.rig_calibration import RigCalibration
+from magfg.core.sample import SampleAccount
 from magfg.estimators.blocks import Block, blocks_of
 from magfg.estimators.initializer import GlobalInitializer, InitializerSettings
 from magfg.estimators.noise import graph_noise
@@ -51,6 +52,7 @@ DETERMINED_RATIO = 0.5  # posterior σ / prior σ at or below which a parameter 
 TRACKED_GAUGES = 1
 SELF_CALIBRATION_GAUGES = 4
 SELF_CALIBRATION_POSES = 3  # measured (tests/test_rig_calibration.py): fewer leave the accel bias or Hall misalignment open
+MAX_REDUCED_CHI2 = 1000.0  # residuals of ~30 σ are no rig error but a wrong pose or model (as the batch's misfit)
 CHUNK = 500  # samples per factor of a tracked session
 MIN_SAMPLES_PER_POSE = 10  # usable field samples a self-calibration pose needs
 START_FIELD_RELATIVE_ERROR = 0.01  # relative field error the poses' starts allow for (the rig is uncalibrated)
@@ -101,6 +103,7 @@ class RigSessionResult:
     directions: int
     poses: int
     field_relative_error: float  # rms relative field residual beyond sensor noise
+    reduced_chi2: float  # of the whole solve (priors included), per degree of freedom
     samples_used: int
     accounts: list = field(default_factory=list)  # SampleAccount per recording
     iterations: int = 0
@@ -366,8 +369,8 @@ def calibrate_rig(recordings, rig, budget="realistic", poses=None):
     recording is a tour of K static poses of unknown pose (self-calibration). Raises
     ``CalibrationRefused`` when the session cannot determine the rig, ValueError on bad input.
     """
-    from magfg.core.sample import SampleAccount
-
+    if not recordings:
+        raise ValueError("a rig session needs at least one recording")
     budget = rig.error_budget(budget)
     _check_budget(budget)
     epm_moment = np.asarray(recordings[0].epm_moment, dtype=float)
@@ -445,8 +448,15 @@ def _result(graph, solved, keys, m, budget, model, segments, accounts, iteration
     determined = int(np.sum(eigenvalues <= DETERMINED_RATIO ** 2))
     residual_error = _field_relative_error(model, segments, solved, keys, m)
     poses = n_poses if n_poses is not None else sum(_distinct_poses(r) for r in recordings)
+    rows = sum(3 * (len(s.mag) + len(s.accel)) for s, _ in segments)
+    reduced_chi2 = 2.0 * graph.error(solved) / max(rows - 6 * (n_poses or 0), 1)
     result = RigSessionResult(calibration, rotvecs, reports, covariance, determined, len(vector), poses,
-                              residual_error, sum(a.used for a in accounts), accounts, iterations)
+                              residual_error, reduced_chi2, sum(a.used for a in accounts), accounts, iterations)
+    if reduced_chi2 > MAX_REDUCED_CHI2:
+        raise CalibrationRefused(
+            f"no rig calibration explains the session: χ²/dof = {reduced_chi2:.0f} > {MAX_REDUCED_CHI2:g} "
+            f"(residual field error {100 * residual_error:.2f} %); a sensor that moved within a pose, --poses that "
+            "is not the tour's pose count, or tracker poses or EPM poses out of step with the readings")
     gauges = TRACKED_GAUGES if n_poses is None else SELF_CALIBRATION_GAUGES
     if len(vector) - determined > gauges:
         raise CalibrationRefused(_refusal(determined, len(vector), gauges, poses, result.samples_used, n_poses is not None))

@@ -145,5 +145,6 @@ def rig_session_report(result, paths):
     lines.append("  (no session determines a common scale of the Hall gain and every moment, only their ratios; "
                  "nor, without truth, a common shift of every EPM centre)")
     lines.append(f"residual relative field error after calibration (beyond sensor noise): "
-                 f"{100 * result.field_relative_error:.3f} % (written as field_relative_error)")
+                 f"{100 * result.field_relative_error:.3f} % (written as field_relative_error); "
+                 f"χ²/dof {result.reduced_chi2:.2f}")
     return "\n".join(lines)
