@@ -51,7 +51,9 @@ DETERMINED_RATIO = 0.5  # posterior σ / prior σ at or below which a parameter 
 # every EPM centre (the poses shift with it).
 TRACKED_GAUGES = 1
 SELF_CALIBRATION_GAUGES = 4
-SELF_CALIBRATION_POSES = 3  # measured (tests/test_rig_calibration.py): fewer leave the accel bias or Hall misalignment open
+# Measured (rig seeds 1–3, 8 s tours): 3 poses determine all but the gauges; 1–2 leave the accel
+# bias or the Hall misalignment open.
+SELF_CALIBRATION_POSES = 3
 MAX_REDUCED_CHI2 = 1000.0  # residuals of ~30 σ are no rig error but a wrong pose or model (as the batch's misfit)
 CHUNK = 500  # samples per factor of a tracked session
 MIN_SAMPLES_PER_POSE = 10  # usable field samples a self-calibration pose needs
