@@ -13,6 +13,8 @@ from pathlib import Path
 import numpy as np
 
 from factors.field_model import FIELD_MODELS, make_field_model
+from factors.lie import so3_exp
+from magfg.core.rig_calibration import RigCalibration
 
 
 @dataclass(frozen=True)
@@ -106,6 +108,8 @@ class Rig:
     error_budgets: dict  # name -> ErrorBudget
     factor_graph_field_relative_error: float  # relative field-model error the factor graph allows for
     robot: RobotLimits
+    calibration: RigCalibration | None = None  # [calibration]: what the estimators undo (None: nominal rig)
+    calibration_field_relative_error: float | None = None  # [calibration] field_relative_error: its residual
 
     @property
     def up_world(self):
@@ -129,6 +133,11 @@ class Rig:
             raise ValueError(f"unknown field model {name!r}; choose one of {', '.join(FIELD_MODELS)}")
         return replace(self, epm=replace(self.epm, field_model=name))
 
+    def with_calibration(self, calibration, field_relative_error=None):
+        """This rig with ``calibration`` (a ``RigCalibration``, or None for the nominal rig) as its
+        [calibration]: e.g. a simulation's true rig errors handed to the estimators (an oracle)."""
+        return replace(self, calibration=calibration, calibration_field_relative_error=field_relative_error)
+
     def error_budget(self, name):
         try:
             return self.error_budgets[name]
@@ -148,6 +157,60 @@ def _field_model_name(name):
     return name
 
 
+CALIBRATION_KEYS = {"field_relative_error", "hall_matrix", "hall_offset", "accel_bias", "epm"}
+CALIBRATION_EPM_KEYS = {"position_offset", "axis_rotation", "moment_scale"}
+
+
+def _unexpected(table, allowed, where):
+    extra = sorted(set(table) - allowed)
+    if extra:
+        raise RigFileError(f"{where} has unknown entr{'y' if len(extra) == 1 else 'ies'} {', '.join(extra)}; "
+                           f"expected {', '.join(sorted(allowed))}")
+
+
+def _read_calibration(table):
+    """(RigCalibration, field_relative_error) from a [calibration] table (see data/README.md)."""
+    try:
+        return _calibration_entries(table)
+    except KeyError as exc:
+        raise RigFileError(f"[calibration] lacks entry {exc.args[0]!r}") from None
+
+
+def _array(value, shape, where):
+    """``value`` as a float array of ``shape``, or a RigFileError naming ``where``."""
+    try:
+        array = np.array(value, dtype=float)
+    except (TypeError, ValueError):
+        array = None
+    if array is None or array.shape != shape:
+        raise RigFileError(f"{where} must be {'a number' if not shape else ' × '.join(map(str, shape)) + ' numbers'}, "
+                           f"got {value!r}")
+    return array
+
+
+def _calibration_entries(table):
+    _unexpected(table, CALIBRATION_KEYS, "[calibration]")
+    epms = table["epm"]
+    if not isinstance(epms, list) or not epms:
+        raise RigFileError("[calibration] needs one [[calibration.epm]] table per EPM")
+    for j, epm in enumerate(epms, start=1):
+        _unexpected(epm, CALIBRATION_EPM_KEYS, f"[[calibration.epm]] {j}")
+    entry = {key: np.array([_array(e[key], shape, f"[[calibration.epm]] {j} {key}") for j, e in enumerate(epms, 1)])
+             for key, shape in (("position_offset", (3,)), ("axis_rotation", (3,)), ("moment_scale", ()))}
+    error = float(_array(table["field_relative_error"], (), "[calibration] field_relative_error"))
+    if not (np.isfinite(error) and error >= 0):
+        raise RigFileError(f"[calibration] field_relative_error must be a finite number ≥ 0, got {error}")
+    calibration = RigCalibration(
+        epm_position=entry["position_offset"],
+        epm_axis_rotation=so3_exp(entry["axis_rotation"]),  # a rotation vector, rad
+        moment_scale=entry["moment_scale"],
+        hall_matrix=_array(table["hall_matrix"], (3, 3), "[calibration] hall_matrix"),
+        hall_offset=_array(table["hall_offset"], (3,), "[calibration] hall_offset"),
+        accel_bias=_array(table["accel_bias"], (3,), "[calibration] accel_bias"),
+    )
+    return calibration, error
+
+
 def _read_rig(text):
     raw = tomllib.loads(text)
     e = raw["epm"]
@@ -164,6 +227,7 @@ def _read_rig(text):
     imu = {k: v for k, v in raw["imu"].items()}
     ekf = dict(raw["ekf"])
     ekf["r_field"] = np.array(ekf["r_field"], dtype=float)
+    calibration, calibration_error = _read_calibration(raw["calibration"]) if "calibration" in raw else (None, None)
     return Rig(
         workspace_side=raw["workspace"]["side"],
         epm=epm,
@@ -176,6 +240,8 @@ def _read_rig(text):
         error_budgets={name: ErrorBudget(name=name, **v) for name, v in raw["errors"].items()},
         factor_graph_field_relative_error=raw["factor_graph"]["field_relative_error"],
         robot=RobotLimits(**raw["robot"]),
+        calibration=calibration,
+        calibration_field_relative_error=calibration_error,
     )
 
 
