@@ -7,6 +7,9 @@ smoother and the paper's EKF, under each variant of what the estimators know:
 
 - dipole, nominal: the paper's point-dipole model, the nominal rig;
 - cylinder, nominal: the exact cylinder model, the nominal rig;
+- cylinder, calibrated: the rig calibrated (``magfg calibrate --rig-session``) from an 8-pose,
+  30 s tracked session of the same rig;
+- cylinder, oracle: the true rig errors handed to the estimators.
 
 Prints per variant and method: median / p95 final position and orientation error (last ok
 estimate), the paper's convergence fraction, the fraction with an ok fix within 1 s of data
@@ -26,21 +29,32 @@ import numpy as np  # noqa: E402
 from joblib import Parallel, delayed  # noqa: E402
 from tqdm import tqdm  # noqa: E402
 
+from magfg.calibration.rig_session import calibrate_rig  # noqa: E402
 from magfg.core.evaluation import evaluate  # noqa: E402
 from magfg.core.rig import load_rig  # noqa: E402
 from magfg.estimators.batch import batch_refine  # noqa: E402
 from magfg.estimators.online import make_online_estimator, run_online  # noqa: E402
+from magfg.sim.sensor_motion import MotionSpec  # noqa: E402
 from magfg.sim.simulator import SimulationSpec, simulate  # noqa: E402
 
 METHODS = ("batch", "smoother", "ekf")
 FIX_WITHIN = 1.0  # s of data: the issue's "fix within 1 s"
+SESSION = dict(seconds=30.0, poses=8)  # the tracked calibration session
+SESSION_SEED = 100_000  # its noise and path seeds, apart from the localization runs'
 
 
-def variant_rigs(rig):
-    """{label: the rig the estimators are given}."""
+def variant_rigs(rig, rig_seed):
+    """{label: the rig the estimators are given} for the physical rig ``rig_seed``."""
+    cylinder = rig.with_field_model("cylinder")
+    session = simulate(SimulationSpec(n_epms=2, seconds=SESSION["seconds"], seed=SESSION_SEED + rig_seed,
+                                      errors="realistic", rig_seed=rig_seed,
+                                      motion=MotionSpec("poses", poses=SESSION["poses"])), cylinder)
+    calibrated = calibrate_rig([session], cylinder)
     return {
         "dipole, nominal": rig.with_field_model("dipole"),
-        "cylinder, nominal": rig.with_field_model("cylinder"),
+        "cylinder, nominal": cylinder,
+        "cylinder, calibrated": cylinder.with_calibration(calibrated.calibration, calibrated.field_relative_error),
+        "cylinder, oracle": cylinder.with_calibration(session.truth_rig),
     }
 
 
@@ -72,7 +86,7 @@ def run_pose(seed, seconds):
     rig = load_rig()
     recording = simulate(SimulationSpec(n_epms=2, seconds=seconds, seed=seed, errors="realistic", rig_seed=seed))
     return {label: {method: outcome(recording, localized(recording, variant, method)) for method in METHODS}
-            for label, variant in variant_rigs(rig).items()}
+            for label, variant in variant_rigs(rig, seed).items()}
 
 
 def summarize(results):
@@ -94,12 +108,13 @@ def summarize(results):
                   f"{np.median(a):>7.2f}° {np.percentile(a, 95):>7.2f}° {converged:>9.0%} {quick:>8.0%} "
                   f"{np.median(first):>12.2f}")
     print("targets (nominal rig, cylinder model): batch --static median <= 1.2 mm; smoother median <= 1.5 mm "
-          "and <= 1°, >= 99 % converged, fix within 1 s for >= 99 %")
+          "and <= 1°, >= 99 % converged, fix within 1 s for >= 99 %; calibrated: within 1.5× of the oracle, "
+          "batch --static median <= 0.5 mm")
     return table
 
 
 def plot(table, path):
-    labels = sorted({label for label, _ in table})
+    labels = list(dict.fromkeys(label for label, _ in table))
     fig, axes = plt.subplots(1, len(METHODS), figsize=(5 * len(METHODS), 4.5), sharey=True)
     for ax, method in zip(axes, METHODS):
         data = [table[(label, method)] for label in labels]
