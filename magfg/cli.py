@@ -20,7 +20,11 @@ COMMANDS = {
     "calibrate": "Fit Hall-sensor and accelerometer calibration from reference measurements.",
     "study": "Reproduce the paper's studies (observability, conditioning, observers, motion) with figures.",
     "live": "Localize live from the I²C sensors (or emulated chips) and the arms' EPM poses.",
+    "import": "Import a ROS 1 or ROS 2 bag (IMU, magnetic field, EPM and tracker poses) as a recording.",
+    "export": "Export a recording as a ROS 1 or ROS 2 bag.",
+    "plot": "Plot a recording and its estimates: errors with ±3σ, 3D paths, field, quality (PNG and SVG).",
 }
+MODULES = {"import": "import_bag"}  # commands whose module name differs (``import`` is a Python keyword)
 
 EXIT_BROKEN_PIPE = 128 + signal.SIGPIPE  # what a shell reports for a process that SIGPIPE ended
 
@@ -39,7 +43,7 @@ def build_parser(command=None):
     for name, help_text in COMMANDS.items():
         command_parser = sub.add_parser(name, help=help_text, description=help_text)
         if name == command:
-            module = importlib.import_module(f"magfg.commands.{name}")
+            module = importlib.import_module(f"magfg.commands.{MODULES.get(name, name)}")
             module.configure(command_parser)
             command_parser.set_defaults(run=module.run)
     return parser

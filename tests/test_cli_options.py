@@ -17,7 +17,7 @@ from scipy.spatial.transform import Rotation
 
 from magfg.core.rig import load_rig
 from magfg.calibration.sensors import load_calibration
-from magfg.cli import COMMANDS, main
+from magfg.cli import COMMANDS, MODULES, main
 from magfg.commands import calibrate, study
 from magfg.io.estimates import read_estimates_csv
 from magfg.io.recording import read_recording
@@ -28,7 +28,7 @@ TESTS = Path(__file__).parent
 
 def configured(name):
     parser = argparse.ArgumentParser(prog=f"magfg {name}")
-    importlib.import_module(f"magfg.commands.{name}").configure(parser)
+    importlib.import_module(f"magfg.commands.{MODULES.get(name, name)}").configure(parser)
     return parser
 
 
