@@ -19,6 +19,7 @@ from magfg.io.estimates import EstimateCsvWriter
 from magfg.io.recording_writer import RecordingWriter
 from magfg.core.evaluation import evaluate
 from magfg.live.emulated import draw_emulated_rig
+from magfg.live.foxglove_server import DEFAULT_PORT as DEFAULT_FOXGLOVE_PORT, foxglove_sinks, tcp_port
 from magfg.live.epm_sources import FileLineSource, UdpLineSource, parse_source_spec, recording_source, simulated_source
 from magfg.live.pairing import PairingSettings
 from magfg.live.pipeline import run_pipeline
@@ -80,6 +81,9 @@ def configure(parser):
     parser.add_argument("--imu-address", type=_address, default=0x6A, help="--bus: LSM6DS3 address (default 0x6A)")
     parser.add_argument("--mag-address", type=_address, default=0x0C, help="--bus: MLX90395 address (default 0x0C)")
     parser.add_argument("--quiet", action="store_true", help="no live status line (warnings are still shown)")
+    parser.add_argument("--foxglove", type=tcp_port, nargs="?", const=DEFAULT_FOXGLOVE_PORT, metavar="PORT",
+                        help=f"serve the samples and estimates to Foxglove on ws://127.0.0.1:PORT "
+                             f"(default {DEFAULT_FOXGLOVE_PORT}; 0: any free port; docs/ros.md)")
     add_rig_option(parser)
 
 
@@ -220,9 +224,10 @@ def run(args, clock=None):
             outputs = _open_outputs(args, moment, rig, truth, view)
             print(f"magfg live: {text}; method {args.method}", flush=True)
             try:
-                result = run_pipeline(sensors, source, estimator, seconds=seconds, queue_size=args.queue_size,
-                                      pairing=pairing, calibration=calibration, view=view, clock=clock, stop=stop,
-                                      on_estimate=outputs[0], on_sample=outputs[1])
+                with foxglove_sinks(args.foxglove, rig, truth, on_sample=outputs[1], on_estimate=outputs[0]) as sinks:
+                    result = run_pipeline(sensors, source, estimator, seconds=seconds, queue_size=args.queue_size,
+                                          pairing=pairing, calibration=calibration, view=view, clock=clock, stop=stop,
+                                          on_estimate=sinks.on_estimate, on_sample=sinks.on_sample)
             finally:
                 for sink in outputs:
                     sink.close()

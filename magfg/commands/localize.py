@@ -3,7 +3,7 @@
 import sys
 import time
 
-from magfg.commands.arguments import add_rig_option, output_file, positive, positive_int, refuse_inapplicable, rig_from_args
+from magfg.commands.arguments import add_rig_option, output_file, output_folder, positive, positive_int, refuse_inapplicable, rig_from_args
 from magfg.core.estimate import quality_summary
 from magfg.estimators.batch import batch_refine
 from magfg.io.estimates import write_estimates_csv
@@ -30,6 +30,9 @@ def configure(parser):
                         help="batch only: the sensor did not move (tight pose chain)")
     parser.add_argument("--out", help="estimate CSV to write (t,x,y,z,qw,qx,qy,qz, covariance)")
     parser.add_argument("--quiet", action="store_true", help="no progress bar")
+    parser.add_argument("--mcap", metavar="RUN.mcap", help="also write the run for Foxglove (EPM poses, estimates, "
+                                                           "truth, field; docs/ros.md)")
+    parser.add_argument("--plot", metavar="DIR", help="also write the run's figures into DIR (as magfg plot)")
     add_rig_option(parser)
 
 
@@ -59,6 +62,22 @@ def check_args(args):
     refuse_inapplicable({"--lag": (args.lag, ("smoother",)), "--static": (args.static, ("batch",))},
                         args.method, "--method")
     output_file(args.out, "--out", inputs=[args.recording])
+    output_file(args.mcap, "--mcap", inputs=[args.recording, args.out])
+    output_folder(args.plot, "--plot")
+
+
+def _write_extras(args, recording, estimates, rig):
+    """--mcap and --plot: the run for Foxglove and its figures."""
+    if args.mcap is not None:
+        from magfg.io.mcap_export import write_mcap
+
+        write_mcap(args.mcap, recording, estimates, rig)
+        print(f"  Foxglove MCAP written to {args.mcap}")
+    if args.plot is not None:
+        from magfg.commands.plot import plot_run
+        from magfg.plots.runs import run_from_estimates
+
+        plot_run(recording, [run_from_estimates(estimates, args.method)], rig, args.plot)
 
 
 def run(args):
@@ -84,6 +103,7 @@ def run(args):
     if recording.has_truth and usable:
         for line in evaluate(recording, usable).summary_lines():
             print("  " + line)
+    _write_extras(args, recording, estimates, rig)
     if not usable:
         print("magfg localize: no estimate is ok: the data do not support a pose", file=sys.stderr)
         return 1

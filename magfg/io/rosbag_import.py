@@ -86,6 +86,16 @@ def _extract_pose(message):
     return _stamp(message.header), {"position": _xyz(pose.position), "quaternion": _xyzw(pose.orientation)}
 
 
+def _rosbags_errors():
+    """The exception classes rosbags raises on a damaged bag or message."""
+    from rosbags.highlevel import AnyReaderError
+    from rosbags.rosbag1 import ReaderError as Rosbag1Error
+    from rosbags.rosbag2 import ReaderError as Rosbag2Error
+    from rosbags.serde import SerdeError
+
+    return (AnyReaderError, Rosbag1Error, Rosbag2Error, SerdeError)
+
+
 class BagReader:
     """An open bag (a context manager): its topics and the messages of one topic as a ``_Stream``."""
 
@@ -99,11 +109,9 @@ class BagReader:
         self._reader = AnyReader([self.path], default_typestore=get_typestore(Stores.ROS2_HUMBLE))
 
     def __enter__(self):
-        from rosbags.highlevel import AnyReaderError
-
         try:
             self._reader.open()
-        except (AnyReaderError, OSError, ValueError, KeyError) as exc:
+        except _rosbags_errors() + (OSError, ValueError, KeyError) as exc:
             raise BagError(f"{self.path}: not a readable ROS bag ({exc})") from None
         self.topics = {c.topic: c.msgtype for c in self._reader.connections}
         self.ros1 = not self._reader.is2
@@ -131,9 +139,12 @@ class BagReader:
             plans.append((self._connections(topic, expected, role), frame, extract))
         raws = {c.id: [] for plan in plans for c in plan[0]}
         connections = {c.id: c for plan in plans for c in plan[0]}
-        for connection, _, raw in self._reader.messages(connections=list(connections.values())):
-            raws[connection.id].append(raw)
-        return [self._stream(request, *self._decoded(plan, raws)) for request, plan in zip(requests, plans)]
+        try:
+            for connection, _, raw in self._reader.messages(connections=list(connections.values())):
+                raws[connection.id].append(raw)
+            return [self._stream(request, *self._decoded(plan, raws)) for request, plan in zip(requests, plans)]
+        except _rosbags_errors() as exc:
+            raise BagError(f"{self.path}: damaged bag or message ({type(exc).__name__}: {exc})") from None
 
     def _reference(self, msgtype, frame, extract):
         """The general path: serialized message -> [(stamp ns, {name: value})]."""

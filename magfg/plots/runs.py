@@ -76,3 +76,11 @@ def run_errors(recording, run):
     orientation = so3_log(np.swapaxes(R_world, -1, -2) @ R_true)
     return RunErrors(run.t, run.position - p_true, np.sqrt(np.diagonal(position_cov, axis1=1, axis2=2)),
                      orientation, np.sqrt(np.diagonal(run.covariance[:, :3, :3], axis1=1, axis2=2)))
+
+
+def run_from_estimates(estimates, label):
+    """An ``EstimateRun`` from ``magfg.core.estimate.Estimate`` objects (as written to the CSV)."""
+    covariance = np.array([np.full((6, 6), np.nan) if e.covariance is None else e.covariance for e in estimates])
+    return EstimateRun(label, np.array([e.t for e in estimates]), np.array([e.position for e in estimates]).reshape(-1, 3),
+                       np.array([e.rotation for e in estimates]).reshape(-1, 3, 3),
+                       np.array([e.quality for e in estimates], dtype=str), covariance.reshape(-1, 6, 6))
