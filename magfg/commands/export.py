@@ -1,5 +1,7 @@
 """magfg export REC.h5 --bag OUT: a magfg recording as a ROS bag, to play in ROS tools (docs/ros.md)."""
 
+from pathlib import Path
+
 from magfg.commands.arguments import output_file
 from magfg.io.rosbag_export import FORMATS, default_topic_map, format_for, write_bag
 
@@ -15,6 +17,8 @@ def configure(parser):
 def run(args):
     from magfg.io.recording import read_recording
 
+    if Path(args.bag).exists():  # checked first: a ROS 2 bag is a folder
+        raise ValueError(f"--bag {args.bag} exists; a bag is never overwritten: remove it or write elsewhere")
     output_file(args.bag, "--bag", inputs=[args.recording])
     recording = read_recording(args.recording)
     fmt = args.format or format_for(args.bag)

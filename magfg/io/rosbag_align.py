@@ -58,7 +58,7 @@ def _left_jacobian_inverse(w):
     W = hat(w)
     small = theta < 1e-6
     t = np.where(small, 1.0, theta)
-    coefficient = np.where(small, 1.0 / 12.0, 1.0 / t**2 - (1.0 + np.cos(t)) / (2.0 * t * np.sin(np.where(small, 1.0, t))))
+    coefficient = np.where(small, 1.0 / 12.0, 1.0 / t**2 - (1.0 + np.cos(t)) / (2.0 * t * np.sin(t)))
     return _EYE3 - 0.5 * W + coefficient[..., None, None] * (W @ W)
 
 

@@ -97,7 +97,7 @@ def _rosbags_errors():
 
 
 class BagReader:
-    """An open bag (a context manager): its topics and the messages of one topic as a ``_Stream``."""
+    """An open bag (a context manager): its topics, and the messages of the topics asked for as ``_Stream`` s."""
 
     def __init__(self, path):
         from rosbags.highlevel import AnyReader
@@ -160,7 +160,7 @@ class BagReader:
         pieces = []  # (bag order key, stamps, values)
         for connection in connections:
             read = self._reference(connection.msgtype, frame, extract)
-            messages = raws[connection.id]
+            messages = list(raws[connection.id])  # entries decoded in groups are set to None
             lengths = np.array([len(r) for r in messages])
             for length in ([] if frame else np.unique(lengths)):
                 index = np.flatnonzero(lengths == length)
@@ -237,10 +237,10 @@ def _pose_at(stream, anchor, tolerance_ns):
     return R, p, ok
 
 
-def import_bag(path, topics, rig, moments=None):
+def import_bag(path, topics, rig):
     """(``Recording``, ``ImportReport``) of the bag at ``path`` read with ``topics`` (a ``TopicMap``) on ``rig``.
 
-    ``moments`` (m,) A·m² default to the map's, then to the rig file's moment for every EPM.
+    The EPM moments are the map's, or the rig file's moment for every EPM.
     """
     report = ImportReport()
     tolerance_ns = int(round(topics.tolerance * 1e9))
@@ -281,22 +281,21 @@ def import_bag(path, topics, rig, moments=None):
         raise BagError(f"{path}: no magnetometer sample has an IMU reading and every pose within "
                        f"{topics.tolerance:g} s: " + "; ".join(f"{c} {r}" for r, c in report.drops.items()))
     report.samples = int(np.count_nonzero(keep))
-    recording = _recording(path, topics, rig, moments, anchor[keep], mag.values["field"][keep],
+    recording = _recording(path, topics, rig, anchor[keep], mag.values["field"][keep],
                            {k: v[imu_index[keep]] for k, v in imu.values.items()},
                            np.stack(epm_position, axis=1)[keep], np.stack(epm_axis, axis=1)[keep],
                            None if truth is None else (R_truth[keep], p_truth[keep]), report)
     return recording, report
 
 
-def _recording(path, topics, rig, moments, stamps, field, imu, epm_position, epm_axis, truth, report):
+def _recording(path, topics, rig, stamps, field, imu, epm_position, epm_axis, truth, report):
     from scipy.spatial.transform import Rotation
 
     gyro = imu["gyro"] if np.all(imu["gyro_known"]) else None
     if gyro is None and np.any(imu["gyro_known"]):
         report.notes.append("IMU: angular velocity unknown (covariance[0] = -1) on some readings: written without gyro")
     m = epm_position.shape[1]
-    moments = moments if moments is not None else topics.moments
-    moment = np.full(m, rig.epm.moment) if moments is None else np.asarray(moments, dtype=float)
+    moment = np.full(m, rig.epm.moment) if topics.moments is None else np.asarray(topics.moments, dtype=float)
     recording = Recording(
         t=stamps / 1e9, accel=imu["accel"], mag=field, epm_position=epm_position, epm_axis=epm_axis,
         epm_moment=moment, gravity=np.asarray(rig.gravity_world, dtype=float), gyro=gyro,
