@@ -138,14 +138,16 @@ def screw_path(R0, p0, twist, t):
     return se3_retract(np.broadcast_to(R0, (K, 3, 3)), np.broadcast_to(p0, (K, 3)), t[:, None] * np.asarray(twist))
 
 
-def sensor_bag(path, recording, mag_scale=1.0, accel_scale=1.0, gap=None, swaps=(), pose_offset_ms=7):
+def sensor_bag(path, recording, mag_scale=1.0, accel_scale=1.0, gap=None, swaps=(), pose_offset_ms=7, nan_field_at=None,
+               unset_pose_at=None):
     """A bag of ``recording``'s first second with the arms and tracker on their own clocks.
 
     EPM 1 is a PoseStamped on /arm1/pose and EPM 2 a tf frame ``epm2`` on /tf (beside a frame ``other``),
     each moving on a constant screw with its magnetisation along the frame's x axis; the tracker is a
     TransformStamped on /tracker. Pose streams run at 50 Hz, ``pose_offset_ms`` after the magnetometer;
     the IMU 3 ms after. ``gap`` = (start, end) s leaves out arm 1 poses; ``swaps`` exchanges the header
-    stamps of magnetometer messages k and k + 1.
+    stamps of magnetometer messages k and k + 1; ``nan_field_at`` makes that field message NaN and
+    ``unset_pose_at`` gives that arm 1 pose an all-zero quaternion.
     """
     n = 50
     mag_ns = np.round(recording.t[:n] * 1e9).astype(np.int64)
@@ -163,8 +165,14 @@ def sensor_bag(path, recording, mag_scale=1.0, accel_scale=1.0, gap=None, swaps=
     arm1 = [(ns, m.pose_stamped(ns, R, p)) for ns, t, R, p in zip(pose_ns, pose_t, *paths["arm1"])
             if gap is None or not gap[0] <= t <= gap[1]]
     other = (np.eye(3), np.zeros(3))
+    field = mag_scale * recording.mag[:n]
+    if nan_field_at is not None:
+        field[nan_field_at] = np.nan
+    if unset_pose_at is not None:
+        arm1[unset_pose_at][1].pose.orientation.w = arm1[unset_pose_at][1].pose.orientation.x = 0.0
+        arm1[unset_pose_at][1].pose.orientation.y = arm1[unset_pose_at][1].pose.orientation.z = 0.0
     write_messages(path, {
-        "/mag": [(ns, m.field(s, mag_scale * b)) for ns, s, b in zip(mag_ns, stamps, recording.mag[:n])],
+        "/mag": [(ns, m.field(s, b)) for ns, s, b in zip(mag_ns, stamps, field)],
         "/imu": [(ns + 3 * MS, m.imu(ns + 3 * MS, accel_scale * a, g))
                  for ns, a, g in zip(mag_ns, recording.accel[:n], recording.gyro[:n])],
         "/arm1/pose": arm1,
@@ -235,6 +243,18 @@ def test_unsorted_stamps_are_sorted_and_counted(recording, tmp_path, rig):
     swapped[[10, 11, 30, 31]] = swapped[[11, 10, 31, 30]]  # each field travels with its stamp
     np.testing.assert_array_equal(back.mag, swapped)
     assert any("stamps out of order 2 time(s); sorted by stamp" in note for note in report.notes)
+
+
+def test_messages_with_nan_or_an_unset_quaternion_are_left_out_and_counted(recording, tmp_path, rig):
+    """The first message of a topic is the decoder's reference, so both also take the one-by-one path."""
+    mag_ns, _ = sensor_bag(tmp_path / "bag", recording, nan_field_at=0, unset_pose_at=2)
+    back, report = import_bag(tmp_path / "bag", SENSOR_BAG_MAP, rig)
+    assert "magnetometer (/mag): 1 message(s) with NaN/inf left out" in report.notes
+    assert "EPM 1 pose (/arm1/pose): 1 message(s) with a non-unit quaternion left out" in report.notes
+    # pose 2 (t = 7 ms) brackets the samples at 0 and 20 ms; sample 0 is gone with its NaN field
+    assert report.drops == {"no EPM 1 pose before and after within 0.02 s": 1}
+    np.testing.assert_allclose(back.t, (mag_ns[2:] + OFFSET_NS) / 1e9, rtol=0, atol=1e-9)
+    np.testing.assert_array_equal(back.mag, recording.mag[2:50])
 
 
 def test_a_topic_map_file_and_flags_that_override_it(recording, tmp_path, capsys):
