@@ -125,7 +125,7 @@ def test_localize_block_lag_and_static(recording_path, tmp_path, rig):
     assert np.ptp(position, axis=0).max() < 1e-9  # one pose for the whole recording
 
 
-def test_simulate_options_reach_the_recording(tmp_path):
+def test_simulate_options_reach_the_recording(tmp_path, rig):
     drift = tmp_path / "drift.h5"
     assert main(["simulate", str(drift), "--epms", "1", "--seconds", "2", "--rate", "25", "--seed", "3",
                  "--motion", "drift", "--drift-speed", "2", "--drift-rate", "5", "--errors", "realistic",
@@ -146,6 +146,14 @@ def test_simulate_options_reach_the_recording(tmp_path):
     excursion = np.linalg.norm(rec.truth_position, axis=1)
     assert excursion.max() == pytest.approx(0.010, rel=1e-3)
     assert np.count_nonzero(excursion > 0) == pytest.approx(rec.n_samples / 4, abs=2)  # 1 s of 4
+
+    move = tmp_path / "move.h5"
+    assert main(["simulate", str(move), "--seconds", "20", "--motion", "move", "--speed", "5", "--turn", "30"]) == 0
+    rec = read_recording(move)
+    path = np.sum(np.linalg.norm(np.diff(rec.truth_position, axis=0), axis=1))
+    assert path == pytest.approx(5e-3 * (rec.t[-1] - rec.t[0]), rel=0.02)
+    np.testing.assert_allclose(np.linalg.norm(rec.gyro - rec.attrs["truth_gyro_bias"], axis=1), np.radians(30.0),
+                               atol=5 * rig.imu.gyro_noise + rig.imu.gyro_lsb)  # the asked turn rate, read by the gyro
 
 
 def test_calibrate_gravity_option_sets_the_fit_gravity(tmp_path, rng, rig):

@@ -7,6 +7,8 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from factors import field_in_sensor, gravity_direction
+from factors.lie import so3_exp
+from magfg.io.recording import RecordingError, read_recording, write_recording
 from magfg.sim.epm_paths import plane_frames, random_epm_paths
 from magfg.sim.sensor_motion import MotionSpec
 from magfg.sim.simulator import SimulationSpec, simulate
@@ -102,3 +104,103 @@ def test_unknown_error_budget_and_epm_count_are_clear_errors():
         simulate(SimulationSpec(seconds=1, errors="optimistic"))
     with pytest.raises(ValueError, match="1..6 EPMs"):
         simulate(SimulationSpec(seconds=1, n_epms=7))
+
+
+def ideal_imu(rig):
+    """The rig with a perfect IMU: no noise, no turn-on bias, a negligible LSB."""
+    return replace(rig, imu=replace(rig.imu, accel_noise_density=0.0, gyro_noise_density=0.0, gyro_turn_on_bias=0.0,
+                                    accel_lsb=1e-12, gyro_lsb=1e-12))
+
+
+MOVES = [MotionSpec("move", speed=0.01, turn=np.radians(20.0)), MotionSpec("move", speed=0.03, turn=np.radians(45.0)),
+         MotionSpec("move", speed=0.001, turn=np.radians(2.0))]
+
+
+@pytest.mark.parametrize("motion", MOVES)
+def test_move_stays_in_the_workspace_at_the_asked_speed_and_turn_rate(rig, motion):
+    recording = simulate(SimulationSpec(seconds=40, seed=4, motion=motion))
+    assert np.all(np.abs(recording.truth_position) <= rig.workspace_side / 2.0)
+    dt = np.diff(recording.t)
+    speed = np.linalg.norm(np.diff(recording.truth_position, axis=0), axis=1) / dt
+    assert np.mean(speed) == pytest.approx(motion.speed, rel=0.1)
+    assert speed.max() > 1.5 * motion.speed  # eased: it speeds up and slows down
+    R = Rotation.from_quat(recording.truth_orientation, scalar_first=True)
+    turn = (R[:-1].inv() * R[1:]).magnitude() / dt
+    assert np.mean(turn) == pytest.approx(motion.turn, rel=0.1)
+    axis = recording.gyro / np.linalg.norm(recording.gyro, axis=1)[:, None]
+    assert np.degrees(np.arccos(np.clip(axis[0] @ axis[-1], -1, 1))) > 30  # the rotation axis drifts
+
+
+@pytest.mark.parametrize("motion", [MOVES[0], MotionSpec("drift", 1e-3, np.radians(10.0)), MotionSpec("static")])
+def test_noise_free_gyro_integrates_to_the_truth_orientation(rig, motion):
+    """Trapezoid integration of the gyro, R ← R exp(ω̄ dt), stays on the truth (0.005° after 10 s)."""
+    recording = simulate(SimulationSpec(seconds=10, seed=6, motion=motion), rig=ideal_imu(rig))
+    R = truth_rotations(recording)
+    if motion.kind == "static":
+        np.testing.assert_array_equal(recording.gyro, 0.0)
+    dt = np.diff(recording.t)[:, None]
+    steps = so3_exp(0.5 * (recording.gyro[1:] + recording.gyro[:-1]) * dt)
+    integrated = R[0]
+    worst = 0.0
+    for i, step in enumerate(steps):
+        integrated = integrated @ step
+        worst = max(worst, Rotation.from_matrix(R[i + 1].T @ integrated).magnitude())
+    assert np.degrees(worst) < 5e-3
+
+
+@pytest.mark.parametrize("motion", [MOVES[1], MotionSpec("drift", 1e-3, np.radians(10.0))])
+def test_noise_free_specific_force_is_the_truth_position_second_derivative(rig, motion):
+    """R·accel + g equals the central second difference of the truth position, and is not just −g.
+
+    The move's acceleration has a kink at each waypoint, where the sensor stops; samples near a
+    stop (speed below 2 % of the mean) are left out of the comparison, and they are few."""
+    recording = simulate(SimulationSpec(seconds=20, seed=8, motion=motion), rig=ideal_imu(rig))
+    R = truth_rotations(recording)
+    world = np.einsum("nij,nj->ni", R, recording.accel) + rig.gravity_world
+    dt = recording.t[1] - recording.t[0]
+    second = (recording.truth_position[2:] - 2 * recording.truth_position[1:-1] + recording.truth_position[:-2]) / dt ** 2
+    speed = np.linalg.norm(recording.truth_position[2:] - recording.truth_position[:-2], axis=1) / (2 * dt)
+    away = speed > 0.02 * np.mean(speed)
+    assert np.mean(away) > 0.85
+    np.testing.assert_allclose(world[1:-1][away], second[away], rtol=5e-3, atol=1e-5)  # rtol: O(dt²) of the difference
+    if motion.kind == "move":
+        assert np.abs(second).max() > 0.01  # the path really accelerates
+
+
+def test_gyro_reads_bias_noise_on_the_lsb_and_saturation_is_flagged(rig):
+    """Static: gyro − turn-on bias has the rig's noise; the bias stays within its bound; LSB counts are
+    integers. A ±0.28 rad/s range at 20 °/s saturates on part of the samples, and those are flagged."""
+    static = simulate(SimulationSpec(seconds=20, seed=10))
+    bias = static.attrs["truth_gyro_bias"]
+    assert np.all(np.abs(bias) <= rig.imu.gyro_turn_on_bias)
+    np.testing.assert_allclose(np.mean(static.gyro, axis=0), bias, atol=5 * rig.imu.gyro_noise / np.sqrt(static.n_samples))
+    assert np.std(static.gyro - bias) == pytest.approx(rig.imu.gyro_noise, rel=0.1)
+    counts = static.gyro / rig.imu.gyro_lsb
+    np.testing.assert_allclose(counts, np.round(counts), atol=1e-6)
+    assert not static.gyro_saturated.any()
+    narrow = replace(rig, imu=replace(rig.imu, gyro_range=0.28))
+    moving = simulate(SimulationSpec(seconds=20, seed=10, motion=MOVES[0]), rig=narrow)
+    flagged = moving.gyro_saturated
+    assert flagged.any() and not flagged.all()
+    np.testing.assert_allclose(np.max(np.abs(moving.gyro[flagged]), axis=1), 0.28)
+    assert np.all(np.max(np.abs(moving.gyro[~flagged]), axis=1) < 0.28)
+
+
+def test_gyro_and_its_flags_round_trip_through_the_file(tmp_path):
+    recording = simulate(SimulationSpec(seconds=2, seed=12, motion=MOVES[0]))
+    recording.gyro_saturated[::7] = True
+    write_recording(tmp_path / "move.h5", recording)
+    back = read_recording(tmp_path / "move.h5")
+    np.testing.assert_array_equal(back.gyro, recording.gyro)
+    np.testing.assert_array_equal(back.gyro_saturated, recording.gyro_saturated)
+    recording.gyro = None
+    with pytest.raises(RecordingError, match="flags/gyro_saturated.*without the dataset 'gyro'"):
+        write_recording(tmp_path / "bad.h5", recording)
+
+
+def test_a_move_is_refused_a_negative_speed_or_a_workspace_without_room(rig):
+    with pytest.raises(ValueError, match="speed and turn rate"):
+        MotionSpec("move", speed=-0.01)
+    tiny = replace(rig, workspace_side=0.03)
+    with pytest.raises(ValueError, match="no room for a move"):
+        simulate(SimulationSpec(seconds=2, motion=MOVES[0]), rig=tiny)

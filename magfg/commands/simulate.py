@@ -18,6 +18,8 @@ MOTION_OPTIONS = {
     "--spike-size": ("spike_size", 1e-3, "MM", non_negative, "excursion in mm", "spike"),
     "--spike-duration": ("spike_duration", 1.0, "S", positive, "duration in s", "spike"),
     "--poses": ("poses", 1, "K", positive_int, "number of static poses visited in turn", "poses"),
+    "--speed": ("speed", 1e-3, "MM_PER_S", non_negative, "mean speed along the path in mm/s", "move"),
+    "--turn": ("turn", np.pi / 180.0, "DEG_PER_S", non_negative, "turn rate in deg/s", "move"),
 }
 
 
@@ -67,6 +69,8 @@ def run(args):
     recording = simulate(spec, rig)
     write_recording(args.out, recording)
     saturated = int(np.count_nonzero(recording.mag_saturated))
+    gyro_saturated = int(np.count_nonzero(recording.gyro_saturated))
     print(f"wrote {args.out}: {recording.n_samples} samples at {args.rate:g} Hz, {recording.n_epms} EPMs, "
-          f"motion {args.motion}, errors {args.errors}, field model {recording.attrs['field_model']}, {saturated} saturated magnetometer samples")
+          f"motion {args.motion}, errors {args.errors}, field model {recording.attrs['field_model']}, {saturated} saturated magnetometer samples"
+          + (f", {gyro_saturated} saturated gyroscope samples" if gyro_saturated else ""))
     return 0

@@ -41,13 +41,29 @@ class EPMSpec:
 
 @dataclass(frozen=True)
 class IMUSpec:
+    """The LSM6DS3: ranges, LSBs, white-noise densities, gyro turn-on bias, bias random walks."""
+
     part: str
     accel_range: float  # m/s²
     accel_lsb: float  # m/s² per LSB
-    accel_noise: float  # m/s² standard deviation
     gyro_range: float  # rad/s
     gyro_lsb: float  # rad/s per LSB
-    gyro_noise: float  # rad/s standard deviation
+    accel_noise_density: float  # m/s²/√Hz
+    gyro_noise_density: float  # rad/s/√Hz
+    noise_bandwidth: float  # Hz
+    gyro_turn_on_bias: float  # rad/s, bound of the per-power-up offset per axis
+    gyro_bias_random_walk: float  # rad/s/√s
+    accel_bias_random_walk: float  # m/s²/√s
+
+    @property
+    def accel_noise(self):
+        """m/s² standard deviation per sample and axis: density × √bandwidth."""
+        return self.accel_noise_density * np.sqrt(self.noise_bandwidth)
+
+    @property
+    def gyro_noise(self):
+        """rad/s standard deviation per sample and axis: density × √bandwidth."""
+        return self.gyro_noise_density * np.sqrt(self.noise_bandwidth)
 
 
 @dataclass(frozen=True)

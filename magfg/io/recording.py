@@ -41,6 +41,7 @@ class Recording:
     truth_orientation: np.ndarray | None = None  # (N, 4) quaternion w, x, y, z, world from sensor
     mag_saturated: np.ndarray | None = None  # (N,) bool
     accel_saturated: np.ndarray | None = None  # (N,) bool
+    gyro_saturated: np.ndarray | None = None  # (N,) bool
     # A simulated rig's hidden errors (``magfg.core.rig_calibration``), all six or none:
     truth_rig_epm_position: np.ndarray | None = None  # (m, 3) m, world: true − reported EPM centre
     truth_rig_epm_axis_rotation: np.ndarray | None = None  # (m, 3, 3): true axis = rotation @ reported
@@ -113,12 +114,13 @@ _DATASETS = {
     "truth_orientation": ("truth/orientation", False),
     "mag_saturated": ("flags/mag_saturated", False),
     "accel_saturated": ("flags/accel_saturated", False),
+    "gyro_saturated": ("flags/gyro_saturated", False),
 }
 RIG_TRUTH_FIELDS = ("epm_position", "epm_axis_rotation", "moment_scale", "hall_matrix", "hall_offset", "accel_bias")
 _DATASETS.update({f"truth_rig_{f}": (f"truth/rig/{f}", False) for f in RIG_TRUTH_FIELDS})
 
 
-_FLAG_FIELDS = ("mag_saturated", "accel_saturated")
+_FLAG_FIELDS = ("mag_saturated", "accel_saturated", "gyro_saturated")
 _NUMERIC_KINDS = "fiu"  # float, signed and unsigned integer dtypes
 
 
@@ -276,7 +278,7 @@ def _validate(rec, source):
     expected = {
         "accel": (n, 3), "mag": (n, 3), "epm/position": (n, m, 3), "epm/axis": (n, m, 3),
         "gyro": (n, 3), "truth/position": (n, 3), "truth/orientation": (n, 4),
-        "flags/mag_saturated": (n,), "flags/accel_saturated": (n,),
+        "flags/mag_saturated": (n,), "flags/accel_saturated": (n,), "flags/gyro_saturated": (n,),
         "truth/rig/epm_position": (m, 3), "truth/rig/epm_axis_rotation": (m, 3, 3), "truth/rig/moment_scale": (m,),
         "truth/rig/hall_matrix": (3, 3), "truth/rig/hall_offset": (3,), "truth/rig/accel_bias": (3,),
     }
@@ -284,6 +286,8 @@ def _validate(rec, source):
     if present and len(present) != len(RIG_TRUTH_FIELDS):
         missing = [f"truth/rig/{f}" for f in RIG_TRUTH_FIELDS if f not in present]
         _fail(source, missing[0], f"is missing while truth/rig/{present[0]} is present: the rig truth is all six or none")
+    if rec.gyro_saturated is not None and rec.gyro is None:
+        _fail(source, "flags/gyro_saturated", "is present without the dataset 'gyro' it flags")
     for name, (h5path, _) in _DATASETS.items():
         value = getattr(rec, name)
         if value is None or h5path in ("t", "epm/moment"):

@@ -3,7 +3,8 @@
 ``draw_errors`` samples the fixed, unknown-to-the-estimator errors of one recording from
 an error budget (rig.toml [errors.*]) as a ``RigCalibration`` (true = corrected(reported)); ``read_sensors`` turns true poses and true EPM
 states into accelerometer and Hall readings, quantized to the LSB and saturated at the
-range, with saturated samples flagged.
+range, with saturated samples flagged; ``read_gyro`` does the same for the LSM6DS3's
+gyroscope from the body angular rate, with the per-power-up bias of ``draw_gyro_bias``.
 """
 
 import numpy as np
@@ -33,13 +34,14 @@ def quantize_and_saturate(value, lsb, full_range):
     return reading, saturated
 
 
-def read_sensors(rig, rotation, position, epm_position, epm_axis, epm_moment, errors, rng):
+def read_sensors(rig, rotation, position, epm_position, epm_axis, epm_moment, errors, rng, acceleration=None):
     """Simulated readings for true poses (N, 3, 3), (N, 3) and reported EPM states.
 
     epm_position (N, m, 3) m and epm_axis (N, m, 3) are what the arms report; the field is
     computed from the true EPM states implied by ``errors`` with the rig's model
-    (``rig.true_field_model``: the exact cylinder unless the rig says dipole). Returns a dict with accel
-    (N, 3) m/s² and mag (N, 3) T in the sensor frame, and their saturation flags.
+    (``rig.true_field_model``: the exact cylinder unless the rig says dipole). The accelerometer
+    reads the specific force Rᵀ(a − g) of the world-frame acceleration (N, 3) m/s² (None: at rest).
+    Returns a dict with accel (N, 3) m/s² and mag (N, 3) T in the sensor frame, and their saturation flags.
     """
     true_epm_position = epm_position + errors.epm_position
     true_epm_axis = np.einsum("mij,nmj->nmi", errors.epm_axis_rotation, epm_axis)
@@ -48,8 +50,23 @@ def read_sensors(rig, rotation, position, epm_position, epm_axis, epm_moment, er
     field_sensor = np.einsum("nji,nj->ni", rotation, field_world)
     mag_true = field_sensor @ errors.hall_matrix.T + errors.hall_offset
     mag = mag_true + rig.magnetometer.noise * rng.normal(size=mag_true.shape)
-    specific_force = np.einsum("nji,j->ni", rotation, -rig.gravity_world) + errors.accel_bias
+    proper = np.broadcast_to(-rig.gravity_world if acceleration is None else acceleration - rig.gravity_world,
+                             np.shape(position))
+    specific_force = np.einsum("nji,nj->ni", rotation, proper) + errors.accel_bias
     accel = specific_force + rig.imu.accel_noise * rng.normal(size=specific_force.shape)
     mag, mag_saturated = quantize_and_saturate(mag, rig.magnetometer.lsb, rig.magnetometer.range)
     accel, accel_saturated = quantize_and_saturate(accel, rig.imu.accel_lsb, rig.imu.accel_range)
     return {"accel": accel, "mag": mag, "mag_saturated": mag_saturated, "accel_saturated": accel_saturated}
+
+
+def draw_gyro_bias(rig, rng):
+    """The gyroscope's turn-on bias (3,) rad/s, sensor frame: uniform within ±``gyro_turn_on_bias``."""
+    return rig.imu.gyro_turn_on_bias * rng.uniform(-1.0, 1.0, size=3)
+
+
+def read_gyro(rig, angular_rate, bias, rng):
+    """Gyroscope readings (N, 3) rad/s, sensor frame, of the body rate ``angular_rate`` (N, 3) rad/s:
+    rate + bias + white noise (``rig.imu.gyro_noise``), on the LSB, clipped at the range; and the
+    saturation flags (N,)."""
+    rate = angular_rate + bias + rig.imu.gyro_noise * rng.normal(size=np.shape(angular_rate))
+    return quantize_and_saturate(rate, rig.imu.gyro_lsb, rig.imu.gyro_range)

@@ -1,4 +1,5 @@
-"""Simulated recordings: random EPM paths, a sensor pose and motion, the sensor model."""
+"""Simulated recordings: random EPM paths, a sensor pose and motion, the sensor model (Hall,
+accelerometer and gyroscope)."""
 
 from dataclasses import asdict, dataclass, field
 
@@ -8,8 +9,8 @@ from scipy.spatial.transform import Rotation
 from magfg.sim.epm_paths import random_epm_paths
 from magfg.io.recording import Recording
 from magfg.core.rig import load_rig
-from magfg.sim.sensor_model import draw_errors, read_sensors
-from magfg.sim.sensor_motion import MotionSpec, random_pose, sensor_trajectory
+from magfg.sim.sensor_model import draw_errors, draw_gyro_bias, read_gyro, read_sensors
+from magfg.sim.sensor_motion import MotionSpec, random_pose, sensor_kinematics
 
 
 RIG_SEED_STREAM = 7  # keeps the rig-error stream of --rig-seed N apart from the stream of --seed N
@@ -49,17 +50,22 @@ def simulate(spec, rig=None):
         rotation0 = np.asarray(spec.rotation, dtype=float)
     if spec.position is not None:
         position0 = np.asarray(spec.position, dtype=float)
-    rotation, position = sensor_trajectory(t, rotation0, position0, spec.motion, rng, rig)
+    motion = sensor_kinematics(t, rotation0, position0, spec.motion, rng, rig)
+    rotation, position = motion.rotation, motion.position
     epm_moment = np.full(spec.n_epms, rig.epm.moment)
     error_rng = rng if spec.rig_seed is None else np.random.default_rng([spec.rig_seed, RIG_SEED_STREAM])
     errors = draw_errors(rig.error_budget(spec.errors), spec.n_epms, error_rng)
-    readings = read_sensors(rig, rotation, position, epm_position, epm_axis, epm_moment, errors, rng)
+    readings = read_sensors(rig, rotation, position, epm_position, epm_axis, epm_moment, errors, rng,
+                            acceleration=motion.acceleration)
+    gyro_bias = draw_gyro_bias(rig, rng)
+    gyro, gyro_saturated = read_gyro(rig, motion.angular_rate, gyro_bias, rng)
     attrs = {
         "source": "magfg simulate",
         "seed": spec.seed,
         "motion": spec.motion.kind,
         "errors": spec.errors,
         "field_model": rig.epm.field_model,
+        "truth_gyro_bias": gyro_bias,
     }
     if spec.rig_seed is not None:
         attrs["rig_seed"] = spec.rig_seed
@@ -68,6 +74,7 @@ def simulate(spec, rig=None):
         t=t,
         accel=readings["accel"],
         mag=readings["mag"],
+        gyro=gyro,
         epm_position=epm_position,
         epm_axis=epm_axis,
         epm_moment=epm_moment,
@@ -76,6 +83,7 @@ def simulate(spec, rig=None):
         truth_orientation=Rotation.from_matrix(rotation).as_quat(scalar_first=True),
         mag_saturated=readings["mag_saturated"],
         accel_saturated=readings["accel_saturated"],
+        gyro_saturated=gyro_saturated,
         attrs=attrs,
     )
     return recording.with_truth_rig(errors)
