@@ -12,6 +12,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from scipy.spatial.transform import Rotation
 
 from magfg.commands import live
 from magfg.commands.localize import localize
@@ -603,3 +604,41 @@ def test_malformed_datagrams_of_each_kind_are_counted(rig):
     assert [p.t for p in poses] == [12.5]
     assert dict(source.account.dropped) == {f"malformed: {kind}": 1 for kind in kinds}
     assert source.account.passed == 1
+
+
+def test_emulated_move_records_the_moving_truth_and_gyro_and_replays_them(tmp_path, capsys, rig):
+    """--motion move: the emulated chips read the moving sensor (its specific force and body rate,
+    the gyro's bias aside), the record holds that truth, and a replay of the record keeps the gyro."""
+    rec = tmp_path / "move.h5"
+    code = run_command("--emulate", "--seconds", "6", "--seed", "5", "--motion", "move", "--speed", "10", "--turn", "20",
+                       "--method", "ekf", "--record", str(rec), "--quiet", clock=SimClock(T0))
+    printed = capsys.readouterr().out
+    assert code in (0, 1) and "moving at 10 mm/s and 20 °/s" in printed and "balanced: yes" in printed, printed
+    recording = read_recording(rec)
+    assert recording.attrs["motion"] == "move" and recording.attrs["motion_speed"] == pytest.approx(0.01)
+    p, dt = recording.truth_position, np.diff(recording.t)
+    assert np.all(np.abs(p) <= rig.workspace_side / 2)
+    assert np.mean(np.linalg.norm(np.diff(p, axis=0), axis=1) / dt) == pytest.approx(0.01, rel=0.1)
+    R = Rotation.from_quat(recording.truth_orientation, scalar_first=True)
+    rate = (R[:-1].inv() * R[1:]).as_rotvec() / dt[:, None]  # body rate between samples
+    offset = 0.5 * (recording.gyro[1:] + recording.gyro[:-1]) - rate  # the turn-on bias, plus noise
+    assert np.mean(np.linalg.norm(rate, axis=1)) == pytest.approx(np.radians(20.0), rel=0.05)
+    assert np.all(np.abs(np.mean(offset, axis=0)) <= rig.imu.gyro_turn_on_bias + 1e-4)
+    assert np.max(np.std(offset, axis=0)) < 2 * rig.imu.gyro_noise
+    # R·accel + g is the path's acceleration (≤ 0.01 m/s²) plus noise, plus gravity turned by the ≤ 10 ms between
+    # the paired IMU and Hall readings (≤ 0.035 m/s² at 20 °/s); a sensor read as static would be metres per s² off
+    world = np.einsum("nij,nj->ni", R.as_matrix(), recording.accel) + rig.gravity_world
+    assert np.max(np.linalg.norm(world, axis=1)) < 0.1
+    estimator = make_online_estimator("ekf", rig, recording.epm_moment, block=20)
+    replay = run_pipeline(ReplayedSensors.of(recording), recording_source(recording), estimator, clock=SimClock(T0))
+    np.testing.assert_array_equal(np.array([s.gyro for s in replay.samples]), recording.gyro)
+
+
+def test_motion_options_need_an_emulated_move(capsys):
+    for argv, words in [
+        (("--bus", "1", "--motion", "move"), "--motion is for --emulate"),
+        (("--emulate", "--speed", "5"), "--speed applies to --motion move only, not static"),
+        (("--emulate", "--motion", "static", "--turn", "5"), "--turn applies to --motion move only"),
+    ]:
+        assert run_command(*argv) == 2, argv
+        assert words in capsys.readouterr().err, argv

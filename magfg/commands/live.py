@@ -13,12 +13,12 @@ import time
 import numpy as np
 
 from magfg.calibration.sensors import CalibrationError, load_calibration
-from magfg.commands.arguments import add_rig_option, output_file, positive, rig_from_args
+from magfg.commands.arguments import add_rig_option, non_negative, output_file, positive, refuse_inapplicable, rig_from_args
 from magfg.drivers import open_bus
 from magfg.io.estimates import EstimateCsvWriter
 from magfg.io.recording_writer import RecordingWriter
 from magfg.core.evaluation import evaluate
-from magfg.live.emulated import draw_emulated_rig
+from magfg.live.emulated import draw_emulated_rig, truth_poses
 from magfg.live.epm_sources import FileLineSource, UdpLineSource, parse_source_spec, recording_source, simulated_source
 from magfg.live.pairing import PairingSettings
 from magfg.live.pipeline import run_pipeline
@@ -30,8 +30,10 @@ from magfg.live.view import LiveView
 from magfg.estimators.online import ONLINE_METHODS, make_online_estimator
 from magfg.io.recording import RecordingError, read_recording
 from magfg.core.rig import load_rig
+from magfg.sim.sensor_motion import MotionSpec
 
 DEFAULT_EMULATED_SECONDS = 20.0
+EMULATED_MOTIONS = ("static", "move")
 
 
 def _rate(text):
@@ -55,7 +57,7 @@ def configure(parser):
     rig = load_rig()
     mode = parser.add_mutually_exclusive_group(required=True)
     mode.add_argument("--emulate", action="store_true",
-                      help="emulated chips driven by the simulator's physics (random static pose, random EPM motion)")
+                      help="emulated chips driven by the simulator's physics (random pose, random EPM motion)")
     mode.add_argument("--bus", type=int, metavar="N", help="real sensors on /dev/i2c-N")
     parser.add_argument("--seconds", type=positive, metavar="S",
                         help=f"run time in s (default {DEFAULT_EMULATED_SECONDS:g} with --emulate, else until Ctrl-C)")
@@ -64,6 +66,13 @@ def configure(parser):
                              "stuck data-ready per wait, saturation per measurement (default 0)")
     parser.add_argument("--seed", type=int, default=0, help="--emulate: random seed of pose, paths, noise, faults (default 0)")
     parser.add_argument("--epms", type=int, default=2, help="number of EPMs, 1..6 (default 2)")
+    parser.add_argument("--motion", choices=EMULATED_MOTIONS, default=None,
+                        help="--emulate: the sensor's motion, as magfg simulate's (default static)")
+    defaults = MotionSpec()
+    parser.add_argument("--speed", type=non_negative, default=None, metavar="MM_PER_S",
+                        help=f"--motion move: mean speed along the path in mm/s (default {1e3 * defaults.speed:g})")
+    parser.add_argument("--turn", type=non_negative, default=None, metavar="DEG_PER_S",
+                        help=f"--motion move: turn rate in deg/s (default {np.degrees(defaults.turn):g})")
     parser.add_argument("--epm-source", metavar="SOURCE",
                         help="--bus: EPM poses from stdin (default), udp:PORT (127.0.0.1) or recording:FILE (docs/live.md)")
     parser.add_argument("--method", choices=ONLINE_METHODS, default="smoother", help="estimator (default smoother)")
@@ -92,6 +101,10 @@ def _check_args(args, rig):
         raise ValueError("--epm-source is for --bus; --emulate takes the EPM poses from the simulator")
     if not args.emulate and args.fault_rate:
         raise ValueError("--fault-rate is for --emulate; real buses bring their own faults")
+    if not args.emulate and args.motion is not None:
+        raise ValueError("--motion is for --emulate; a real sensor moves as it is moved")
+    refuse_inapplicable({"--speed": (args.speed, ("move",)), "--turn": (args.turn, ("move",))},
+                        args.motion or "static", "--motion")
     kind, value = parse_source_spec(args.epm_source or "stdin")
     inputs = [args.calibration] + ([value] if kind == "recording" else [])
     output_file(args.out, "--out", inputs)
@@ -102,11 +115,14 @@ def _setup(args, rig):
     """(sensors spec, EPM source, EPM moments, truth or None, seconds, description)."""
     if args.emulate:
         seconds = args.seconds or DEFAULT_EMULATED_SECONDS
-        emulated = draw_emulated_rig(rig, args.epms, seconds, args.seed, args.fault_rate)
+        motion = _motion(args)
+        emulated = draw_emulated_rig(rig, args.epms, seconds, args.seed, args.fault_rate, motion)
+        moving = (f", moving at {1e3 * motion.speed:g} mm/s and {np.degrees(motion.turn):g} °/s from there"
+                  if motion.kind == "move" else "")
         text = (f"emulated rig, {args.epms} EPMs, seed {args.seed}, fault rate {args.fault_rate:g}, {seconds:g} s; "
-                f"truth: position {(1e3 * emulated.position).round(2)} mm")
+                f"truth: position {(1e3 * emulated.position).round(2)} mm{moving}")
         return (EmulatedSensors(emulated, rig.rate), simulated_source(emulated), emulated.epm_moment,
-                (emulated.rotation, emulated.position), seconds, text)
+                truth_poses(emulated), seconds, text)
     open_bus(args.bus).close()  # a clear error now if /dev/i2c-N is absent or not permitted
     sensors = HardwareSensors(args.bus, rig.rate, args.imu_address, args.mag_address)
     kind, value = parse_source_spec(args.epm_source or "stdin")
@@ -123,6 +139,13 @@ def _setup(args, rig):
     text = f"/dev/i2c-{args.bus}, EPM poses from {source.description}, " + (
         f"{args.seconds:g} s" if args.seconds else "until Ctrl-C")
     return sensors, source, moment, None, args.seconds, text
+
+
+def _motion(args):
+    """The emulated sensor's ``MotionSpec`` from --motion, --speed (mm/s) and --turn (deg/s)."""
+    given = {"speed": None if args.speed is None else 1e-3 * args.speed,
+             "turn": None if args.turn is None else np.radians(args.turn)}
+    return MotionSpec(kind=args.motion or "static", **{k: v for k, v in given.items() if v is not None})
 
 
 class _Sink:
@@ -160,7 +183,10 @@ def _open_outputs(args, moment, rig, truth, view):
     estimates = _Sink(csv, csv and csv.write, "--out", view)
     attrs = {"source": "magfg live", "emulated": int(args.emulate), "method": args.method}
     if args.emulate:
-        attrs.update(seed=args.seed, fault_rate=args.fault_rate)
+        attrs.update(seed=args.seed, fault_rate=args.fault_rate, motion=args.motion or "static")
+        if args.motion == "move":
+            motion = _motion(args)
+            attrs.update(motion_speed=motion.speed, motion_turn=motion.turn)
     h5 = RecordingWriter(args.record, moment, rig.gravity_world, attrs, truth) if args.record else None
     return estimates, _Sink(h5, h5 and h5.append, "--record", view)
 

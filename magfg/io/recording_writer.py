@@ -24,7 +24,8 @@ class RecordingWriter:
     """Append ``magfg.core.sample.Sample`` objects to the recording at ``path`` (a context manager).
 
     epm_moment (m,) A·m²; gravity (3,) m/s², world; truth (rotation (3, 3) world from
-    sensor, position (3,) m) of a static pose, written for every sample, or None.
+    sensor, position (3,) m) of a static pose, written for every sample, or a callable of the
+    sample times (n,) s giving (rotation (n, 3, 3), position (n, 3)), or None.
     """
 
     def __init__(self, path, epm_moment, gravity, attrs=None, truth=None, chunk=DEFAULT_CHUNK):
@@ -34,10 +35,7 @@ class RecordingWriter:
         self.epm_moment = np.asarray(epm_moment, dtype=float)
         self.gravity = np.asarray(gravity, dtype=float)
         self.attrs = dict(attrs or {})
-        self.truth = None
-        if truth is not None:
-            rotation, position = truth
-            self.truth = (np.asarray(position, dtype=float), Rotation.from_matrix(rotation).as_quat(scalar_first=True))
+        self.truth = truth if truth is None or callable(truth) else (lambda t, static=truth: static)
         self.chunk = chunk
         self.written = 0  # samples on disk
         self._pending = []
@@ -64,8 +62,9 @@ class RecordingWriter:
             accel_saturated=np.array([bool(s.accel_saturated) for s in samples]),
         )
         if self.truth is not None:
-            rec.truth_position = np.broadcast_to(self.truth[0], (n, 3)).copy()
-            rec.truth_orientation = np.broadcast_to(self.truth[1], (n, 4)).copy()
+            rotation, position = self.truth(rec.t)
+            rec.truth_position = np.broadcast_to(np.asarray(position, dtype=float), (n, 3)).copy()
+            rec.truth_orientation = np.broadcast_to(Rotation.from_matrix(rotation).as_quat(scalar_first=True), (n, 4)).copy()
         validate(rec, source=f"{self.path} (samples {self.written}..{self.written + n - 1})")
         if rec.t[0] <= self._last_t:
             raise RecordingError(f"{self.path}: sample time {rec.t[0]!r} s is not after the last written {self._last_t!r} s")

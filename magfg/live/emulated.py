@@ -1,11 +1,12 @@
-"""The emulated rig: a random static sensor pose, random EPM paths, and the physics the emulated chips read.
+"""The emulated rig: a random sensor pose and motion, random EPM paths, and the physics the emulated chips read.
 
 ``EmulatedRig`` is drawn in the main process (``draw_emulated_rig``) and sent to the reader
 process, where ``Physics`` gives the chips ``truth(t) -> (field_sensor_T, specific_force_sensor_mps2,
 angular_rate_sensor_radps)`` at monotonic time t: the field of the EPMs (the rig's model, the
-exact cylinder by default) at their
-interpolated pose (as the pairer interpolates it) rotated into the sensor frame, gravity's
-specific force, zero rotation, plus the rig's sensor noise. The EPM source releases the
+exact cylinder by default) at their interpolated pose (as the pairer interpolates it), at the
+sensor's pose of the moment (``sensor_path``: static by default, or ``--motion move``), rotated
+into the sensor frame; the specific force Rᵀ(a − g) of the sensor's path; its body angular rate
+plus the gyroscope's turn-on bias; plus the rig's sensor noise. The EPM source releases the
 same path's poses at run times ``path_t``.
 """
 
@@ -23,8 +24,10 @@ PATH_MARGIN_S = 2.0  # s of EPM path beyond the run, so the last readings still 
 class EmulatedRig:
     """Truth of an emulated run. Pose world from sensor; path (N,) run-time s, (N, m, 3) m and unit axes, world."""
 
-    rotation: np.ndarray  # (3, 3)
-    position: np.ndarray  # (3,) m, world
+    rotation: np.ndarray  # (3, 3) at run time 0
+    position: np.ndarray  # (3,) m, world, at run time 0
+    sensor: object  # run time (N,) s -> ``sensor_motion.Kinematics`` (a ``sensor_path``)
+    gyro_bias: np.ndarray  # (3,) rad/s, sensor frame: the gyroscope's turn-on bias
     path_t: np.ndarray  # (N,) s since the reader was ready
     epm_position: np.ndarray  # (N, m, 3) m, world
     epm_axis: np.ndarray  # (N, m, 3), world
@@ -38,22 +41,37 @@ class EmulatedRig:
     seed: int
 
 
-def draw_emulated_rig(rig, n_epms, seconds, seed, fault_rate):
-    """A random static pose (``random_pose``) and random EPM paths (``random_epm_paths``) from ``seed``."""
+def draw_emulated_rig(rig, n_epms, seconds, seed, fault_rate, motion=None):
+    """A random starting pose (``random_pose``), random EPM paths (``random_epm_paths``), the sensor's
+    path under ``motion`` (a ``MotionSpec``, static by default; drawn over the run and the margin)
+    and the gyroscope's turn-on bias, from ``seed``."""
     from magfg.sim.epm_paths import random_epm_paths
-    from magfg.sim.sensor_motion import random_pose
+    from magfg.sim.sensor_model import draw_gyro_bias
+    from magfg.sim.sensor_motion import MotionSpec, random_pose, sensor_path
 
     rng = np.random.default_rng(seed)
     rotation, position = random_pose(rig, rng)
     n = int(np.ceil((seconds + PATH_MARGIN_S) * rig.rate)) + 1
     epm_position, epm_axis = random_epm_paths(rig, n_epms, n, rig.rate, rng)
+    sensor = sensor_path(rotation, position, motion or MotionSpec(), seconds + PATH_MARGIN_S, rng, rig, n_samples=n)
     return EmulatedRig(
-        rotation=rotation, position=position, path_t=np.arange(n) / rig.rate,
+        rotation=rotation, position=position, sensor=sensor, gyro_bias=draw_gyro_bias(rig, rng),
+        path_t=np.arange(n) / rig.rate,
         epm_position=epm_position, epm_axis=epm_axis, epm_moment=np.full(n_epms, rig.epm.moment),
         field_model=rig.true_field_model,
         gravity=np.asarray(rig.gravity_world, dtype=float), field_noise=rig.magnetometer.noise,
         accel_noise=rig.imu.accel_noise, gyro_noise=rig.imu.gyro_noise, fault_rate=float(fault_rate), seed=int(seed),
     )
+
+
+def truth_poses(emulated):
+    """The run's truth for ``session_recording`` and ``RecordingWriter``: sample run times (n,) s →
+    (rotation (n, 3, 3) world from sensor, position (n, 3) m, world)."""
+    def poses(t):
+        k = emulated.sensor(np.maximum(np.asarray(t, dtype=float), 0.0))
+        return k.rotation, k.position
+
+    return poses
 
 
 class Physics:
@@ -63,7 +81,6 @@ class Physics:
         self.emulated = emulated
         self.t0 = None
         self.rng = np.random.default_rng(noise_seed)
-        self._specific_force = emulated.rotation.T @ -emulated.gravity
 
     def epm_at(self, run_t):
         """EPM position (m, 3) and axis (m, 3) at run time ``run_t`` (s), held at the path's ends."""
@@ -80,8 +97,10 @@ class Physics:
         e = self.emulated
         run_t = -np.inf if self.t0 is None else t - self.t0
         epm_position, epm_axis = self.epm_at(run_t)
-        field_world, _ = e.field_model(e.position, epm_position, epm_axis, e.epm_moment)
+        k = e.sensor(np.array([max(run_t, 0.0)]))  # the sensor holds its starting pose until the run starts
+        rotation = k.rotation[0]
+        field_world, _ = e.field_model(k.position[0], epm_position, epm_axis, e.epm_moment)
         noise = self.rng.normal(size=(3, 3))
-        return (e.rotation.T @ field_world + e.field_noise * noise[0],
-                self._specific_force + e.accel_noise * noise[1],
-                e.gyro_noise * noise[2])
+        return (rotation.T @ field_world + e.field_noise * noise[0],
+                rotation.T @ (k.acceleration[0] - e.gravity) + e.accel_noise * noise[1],
+                k.angular_rate[0] + e.gyro_bias + e.gyro_noise * noise[2])

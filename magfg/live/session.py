@@ -7,7 +7,8 @@ from magfg.io.recording import Recording
 
 
 def session_recording(samples, epm_moment, gravity, truth=None, attrs=None):
-    """A ``Recording`` of ``samples`` (run-time s), with truth (rotation (3, 3), position (3,)) of a static pose if given."""
+    """A ``Recording`` of ``samples`` (run-time s), with truth if given: (rotation (3, 3), position (3,)) of a
+    static pose, or a callable of the sample times (n,) giving (rotation (n, 3, 3), position (n, 3))."""
     if not samples:
         raise ValueError("no samples were paired, so there is no session to record")
     n = len(samples)
@@ -25,7 +26,7 @@ def session_recording(samples, epm_moment, gravity, truth=None, attrs=None):
         attrs=dict(attrs or {}),
     )
     if truth is not None:
-        rotation, position = truth
+        rotation, position = truth(rec.t) if callable(truth) else truth
         rec.truth_position = np.broadcast_to(np.asarray(position, dtype=float), (n, 3)).copy()
         quaternion = Rotation.from_matrix(rotation).as_quat(scalar_first=True)
         rec.truth_orientation = np.broadcast_to(quaternion, (n, 4)).copy()
