@@ -28,10 +28,9 @@ def good_file(tmp_path, recording):
 def test_round_trip_preserves_every_dataset(good_file, recording):
     loaded = read_recording(good_file)
     for name in ("t", "accel", "mag", "epm_position", "epm_axis", "epm_moment", "gravity",
-                 "truth_position", "truth_orientation", "mag_saturated", "accel_saturated"):
+                 "truth_position", "truth_orientation", "mag_saturated", "accel_saturated", "gyro", "gyro_saturated"):
         np.testing.assert_array_equal(getattr(loaded, name), getattr(recording, name), err_msg=name)
     assert loaded.attrs["seed"] == 11
-    assert loaded.gyro is None
 
 
 def test_minimal_file_written_by_another_tool_loads(tmp_path, recording):
