@@ -86,6 +86,14 @@ class ErrorBudget:
 
 
 @dataclass(frozen=True)
+class FactorGraphNoise:
+    """What the factor graph's field noise allows for beyond the sensor (rig.toml [factor_graph])."""
+
+    model_relative_error: dict  # field model name -> per-axis σ of its error, relative to |B|
+    assumed_errors: str  # the error budget that stands for an uncalibrated rig's unknown errors
+
+
+@dataclass(frozen=True)
 class RobotLimits:
     """How fast the localized robot can move (rig.toml [robot])."""
 
@@ -104,8 +112,11 @@ class Rig:
     magnetometer: MagnetometerSpec
     ekf: EKFParams
     error_budgets: dict  # name -> ErrorBudget
-    factor_graph_field_relative_error: float  # relative field-model error the factor graph allows for
+    factor_graph: FactorGraphNoise
     robot: RobotLimits
+    # [calibration] field_relative_error: the calibration's residual relative field error, per
+    # axis (None without a [calibration] section: the error budget ``factor_graph.assumed_errors`` applies)
+    calibration_field_relative_error: float | None = None
 
     @property
     def up_world(self):
@@ -129,6 +140,12 @@ class Rig:
             raise ValueError(f"unknown field model {name!r}; choose one of {', '.join(FIELD_MODELS)}")
         return replace(self, epm=replace(self.epm, field_model=name))
 
+    def assuming_errors(self, name):
+        """This rig with its uncalibrated errors assumed to be those of budget ``name`` (e.g. "none":
+        a simulated ideal rig, whose field noise is then the sensor's alone with an exact model)."""
+        self.error_budget(name)
+        return replace(self, factor_graph=replace(self.factor_graph, assumed_errors=name))
+
     def error_budget(self, name):
         try:
             return self.error_budgets[name]
@@ -148,6 +165,27 @@ def _field_model_name(name):
     return name
 
 
+def _factor_graph(raw, budgets):
+    models = dict(raw["model_relative_error"])
+    if sorted(models) != sorted(FIELD_MODELS) or not all(isinstance(v, (int, float)) and v >= 0 for v in models.values()):
+        raise RigFileError(f"[factor_graph] model_relative_error = {models!r}; give a relative error ≥ 0 "
+                           f"for each of {', '.join(FIELD_MODELS)}")
+    if raw["assumed_errors"] not in budgets:
+        raise RigFileError(f"[factor_graph] assumed_errors = {raw['assumed_errors']!r}; choose one of the "
+                           f"error budgets {', '.join(sorted(budgets))}")
+    return FactorGraphNoise(model_relative_error={k: float(v) for k, v in models.items()},
+                            assumed_errors=raw["assumed_errors"])
+
+
+def _calibration_field_relative_error(raw):
+    if "calibration" not in raw:
+        return None
+    value = raw["calibration"]["field_relative_error"]
+    if not isinstance(value, (int, float)) or not value >= 0:
+        raise RigFileError(f"[calibration] field_relative_error = {value!r}; give a relative error ≥ 0")
+    return float(value)
+
+
 def _read_rig(text):
     raw = tomllib.loads(text)
     e = raw["epm"]
@@ -164,6 +202,7 @@ def _read_rig(text):
     imu = {k: v for k, v in raw["imu"].items()}
     ekf = dict(raw["ekf"])
     ekf["r_field"] = np.array(ekf["r_field"], dtype=float)
+    budgets = {name: ErrorBudget(name=name, **v) for name, v in raw["errors"].items()}
     return Rig(
         workspace_side=raw["workspace"]["side"],
         epm=epm,
@@ -173,9 +212,10 @@ def _read_rig(text):
         imu=IMUSpec(**imu),
         magnetometer=MagnetometerSpec(**raw["magnetometer"]),
         ekf=EKFParams(**ekf),
-        error_budgets={name: ErrorBudget(name=name, **v) for name, v in raw["errors"].items()},
-        factor_graph_field_relative_error=raw["factor_graph"]["field_relative_error"],
+        error_budgets=budgets,
+        factor_graph=_factor_graph(raw["factor_graph"], budgets),
         robot=RobotLimits(**raw["robot"]),
+        calibration_field_relative_error=_calibration_field_relative_error(raw),
     )
 
 
