@@ -66,6 +66,7 @@ def with_shifted_arm(recording, start, stop, offset_m):
 def test_a_mis_registered_single_epm_never_gives_an_ok_pose_far_off(rig, method):
     """With one EPM, shifting the magnet shifts the best pose by the same amount at a perfect
     fit: only the robot's reach can tell. The arm reports 89 mm off for 1.2 s."""
+    rig = rig.assuming_errors("none")  # a noise-only simulation: an ideal rig
     recording = simulate(SimulationSpec(n_epms=1, seconds=12, seed=21))
     recording = with_shifted_arm(recording, 200, 260, np.array([0.0, 0.089, 0.0]))
     if method == "batch":

@@ -92,13 +92,14 @@ def test_the_gate_names_a_poor_fit_and_an_unobservable_direction():
 
 @pytest.mark.parametrize("errors", ["none", "realistic"])
 def test_smoother_estimates_on_clean_data_are_ok_and_accurate(rig, errors):
+    """The rig file says which errors the rig has (a simulated ideal rig: none)."""
     recording = simulate(SimulationSpec(seconds=12, seed=4, errors=errors))
-    _, estimates = run(rig, recording, "smoother")
+    _, estimates = run(rig.assuming_errors(errors), recording, "smoother")
     ok = [e for e in estimates if e.ok]
     if errors == "none":
         assert len(ok) == len(estimates)
-    else:  # unmodelled rig errors show in the residuals: a few blocks fit too poorly to be trusted
-        assert len(ok) >= 0.9 * len(estimates)
+    else:  # the rig errors' bias (σ 3-4 mm) leaves the first seconds' few configurations unobservable
+        assert len(ok) >= 0.75 * len(estimates)
     assert position_errors(recording, ok).max() < (1e-3 if errors == "none" else 10e-3)
 
 

@@ -13,7 +13,7 @@ factors, found in five steps:
 4. Motion density from the data (``motion_density``): how far the single-block poses spread
    and how that spread grows with the time between them.
 5. The chain: LM over all blocks with that density, from the single-block poses (where they
-   are determined; else the tracked ones). Blocks that no pose fits alone are then left out
+   are determined; else the tracked ones). Blocks that the chain does not fit are then left out
    of the chain and it is solved again, so that they do not pull their neighbours.
 
 Every estimate is then checked by ``magfg.estimators.quality.assess``: a chain pose on its
@@ -31,14 +31,14 @@ from magfg.core.estimate import Estimate
 from magfg.core.sample import SampleAccount
 from magfg.estimators.blocks import blocks_of, merge_blocks
 from magfg.estimators.initializer import GlobalInitializer
-from magfg.estimators.noise import graph_noise
-from magfg.estimators.quality import ContinuityGate, QualityGate, assess_estimate, inflated
+from magfg.estimators.noise import graph_noise, rig_error_covariance, rig_error_terms
+from magfg.estimators.quality import MAX_REDUCED_CHI2, ContinuityGate, QualityGate, assess_estimate, inflated
 from magfg.estimators.solve import StackedBlocks, levenberg_marquardt, pose_arrays
 
 # The single-block poses' errors from unmodelled rig errors follow the EPM configuration,
 # which changes over about a second; the variogram is fitted beyond that, up to this span.
 VARIOGRAM_LAGS = (2.0, 20.0)  # s
-MISFIT_REDUCED_CHI2 = 1000.0  # a block that no pose fits better than this is left out of the chain
+MISFIT_REDUCED_CHI2 = MAX_REDUCED_CHI2  # a block the chain fits worse than this is left out of it
 _HALF_NORMAL_MEDIAN = 0.4549  # median of χ²(1): median(d²) = 0.4549 σ² for Gaussian d
 _MIN_PAIRS = 10  # pairs of usable poses a lag needs to enter the variogram
 
@@ -104,7 +104,8 @@ def determined(information, gate):
     scale = np.repeat([gate.max_rotation_sigma, gate.max_position_sigma], 3)
     scaled = scale[:, None] * np.asarray(information, dtype=float) * scale[None, :]
     result = np.all(np.isfinite(scaled), axis=(1, 2))
-    result[result] = np.linalg.eigvalsh(scaled[result])[:, 0] > 0
+    # Below 1e-9 (σ beyond 3·10⁴ × the limit, or an exactly singular information) nothing is determined.
+    result[result] = np.linalg.eigvalsh(scaled[result])[:, 0] > 1e-9
     covariance = np.linalg.inv(scaled[result])
     result[result] = ((np.linalg.eigvalsh(covariance[:, :3, :3])[:, -1] <= 1.0)
                       & (np.linalg.eigvalsh(covariance[:, 3:, 3:])[:, -1] <= 1.0))
@@ -199,19 +200,15 @@ def _chain(stack, keys, blocks, rotation, position, density):
 
 
 def _without_misfits(stack, solved, keys):
-    """Leave out of the chain the blocks whose data no pose explains (wrong EPM poses, a
-    motion within the block), so that they do not pull their neighbours, and solve again;
-    their poses are then the motion model's. A block that misfits at the chain's solution
-    is refitted alone from there: only if it still fits worse than that is it left out
-    (a block that fits alone is kept: the chain's motion model weighs against it)."""
+    """Leave out of the chain the blocks whose data the chain's poses do not explain (wrong EPM
+    poses, a motion the motion model does not allow), so that they do not pull their neighbours,
+    and solve again; their poses are then the motion model's. (With the rig errors in the noise
+    model, a block the chain misfits is wrong data or wrong motion even when some pose of its own
+    fits it: a frozen arm report near the EPMs' true states can.)"""
     rotation, position = pose_arrays(solved.values, keys)
     chi2, _, _ = stack.normal_equations(rotation, position)
     dof = np.maximum(stack.rows - 6, 1)
-    misfit = np.flatnonzero(chi2 / dof > MISFIT_REDUCED_CHI2)
-    if not len(misfit):
-        return solved
-    _, _, alone, _ = _local_lm(stack, rotation[misfit], position[misfit], misfit, np.arange(len(misfit)), iterations=10)
-    unexplained = misfit[alone / dof[misfit] > MISFIT_REDUCED_CHI2]
+    unexplained = np.flatnonzero(chi2 / dof > MISFIT_REDUCED_CHI2)
     if not len(unexplained) or len(unexplained) == len(keys):
         return solved
     stack.active[unexplained] = False
@@ -263,15 +260,16 @@ def batch_refine(recording, rig, block=None, static=False, init_window=4.0, trac
                                  MotionDensity(noise.rotation_per_sqrt_second, noise.position_per_sqrt_second))
         solved = _chain(stack, keys, blocks, rotation, position, density)
         solved = _without_misfits(stack, solved, keys)
-    estimates = _checked_estimates(stack, solved, blocks, keys, static, covariances, gate)
+    estimates = _checked_estimates(stack, solved, blocks, keys, static, covariances, gate, noise)
     continuity = ContinuityGate(rig.robot)
     estimates = [continuity.judge(e) for e in estimates]
     sigmas = None if density is None else np.array([density.rotation, density.position])
     return BatchResult(estimates, account, init, count, solved.iterations, solved.error, sigmas)
 
 
-def _checked_estimates(stack, solved, blocks, keys, static, covariances, gate):
-    """An Estimate per block with its marginal covariance (scaled by max(1, χ²/dof)) and its quality."""
+def _checked_estimates(stack, solved, blocks, keys, static, covariances, gate, noise):
+    """An Estimate per block with its marginal covariance (scaled by max(1, χ²/dof); the static
+    pose's with the rig errors' share added, ``rig_error_covariance``) and its quality."""
     unique = stack.unique_keys
     marginals = gtsam.Marginals(solved.linearized, solved.values)
     covariance = {key: marginals.marginalCovariance(key) for key in unique}
@@ -279,7 +277,9 @@ def _checked_estimates(stack, solved, blocks, keys, static, covariances, gate):
     chi2, _, _ = stack.normal_equations(rotation, position)
     if static:
         whole = merge_blocks(blocks)
-        reported = [inflated(covariance[unique[0]], chi2.sum(), stack.rows.sum())] * len(blocks)
+        rig_errors = rig_error_covariance(noise, *rig_error_terms(noise, rotation[0], position[0], whole,
+                                                                  stack.epm_moment, stack.up_world))
+        reported = [inflated(covariance[unique[0]], chi2.sum(), stack.rows.sum()) + rig_errors] * len(blocks)
         verdict = assess_estimate(chi2.sum(), stack.rows.sum(), np.linalg.inv(reported[0]),
                                   whole.n_configurations, whole.dropped, gate)
         verdicts = [verdict] * len(blocks)
@@ -287,7 +287,7 @@ def _checked_estimates(stack, solved, blocks, keys, static, covariances, gate):
         reported = [inflated(covariance[key], c, rows) for key, c, rows in zip(keys, chi2, stack.rows)]
         verdicts = [assess_estimate(c, rows, np.linalg.inv(cov), b.n_configurations, b.dropped, gate)
                     for c, rows, cov, b in zip(chi2, stack.rows, reported, blocks)]
-        verdicts = [(q, r if active else f"{r}; no pose fits the block, its factors were left out of the chain")
+        verdicts = [(q, r if active else f"{r}; the chain's poses do not fit the block, its factors were left out of the chain")
                     for (q, r), active in zip(verdicts, stack.active)]
     return [Estimate(t=b.t, rotation=R, position=p, covariance=cov if covariances else None,
                      quality=quality, reason=reason)

@@ -25,6 +25,7 @@ from factors.models import field_norm
 from magfg.estimators.blocks import merge_blocks
 from magfg.estimators.graph_factors import block_factors
 from magfg.estimators.noise import graph_noise
+from magfg.estimators.quality import MAX_REDUCED_CHI2
 
 POSE_KEY = 0
 CANDIDATE_MARGIN = 0.02  # m searched beyond each workspace face
@@ -45,9 +46,9 @@ class InitializerSettings:
     # A runner-up within this Δχ² of the best (after scaling by the best fit's χ²/dof, so
     # unmodelled rig errors do not make every fix look ambiguous) makes the fix ambiguous.
     ambiguity_chi2: float = 25.0
-    # χ²/dof above this is no fix: residuals of ~30 σ (≈ 100 µT) are no longer rig errors
+    # χ²/dof above this is no fix: no longer noise and rig error (``quality.MAX_REDUCED_CHI2``)
     # but a wrong pose or a wrong model.
-    max_reduced_chi2: float = 1000.0
+    max_reduced_chi2: float = MAX_REDUCED_CHI2
     max_position_sigma: float = 5e-3  # m, largest marginal position standard deviation of a fix
     max_rotation_sigma: float = np.radians(3.0)  # rad
 

@@ -6,7 +6,9 @@ eigenvalues of the pose information matrix Λ (6, 6, in ξ = [ω, v], 1/rad² an
 scaled by the largest standard deviations a usable pose may have,
 D Λ D with D = diag(σ_rot_max · 1₃, σ_pos_max · 1₃): an eigenvalue below 1 is a pose
 direction the data determine worse than that, so the estimate is ``unobservable``.
-The reported covariance is scaled by max(1, χ²/dof) (``inflated``). Continuity
+The reported covariance is scaled by max(1, χ²/dof) (``inflated``), and the smoother's and
+the static batch's add the bias the rig's fixed unknown errors cause
+(``magfg.estimators.noise.rig_error_covariance``). Continuity
 (``ContinuityGate``): an estimate that moved faster than the robot can since the last ok
 one is ``poor_fit``, whatever its own fit.
 """
@@ -19,20 +21,30 @@ from factors.lie import so3_log
 from magfg.core.estimate import NO_DATA, OK, OUTLIER_REJECTED, POOR_FIT, UNOBSERVABLE
 
 
+# χ²/dof above which a fit is not the noise model's (rig.toml [factor_graph]: sensor noise and
+# the field's relative model and rig error). Measured with the realistic error budget, m = 2,
+# 30 s (benchmarks/bench_noise.py --chi2): a smoother block's χ²/dof is 0.005 at the median and
+# at most 0.57 (static sensor), 0.05 and at most 0.69 (drifting 0.1 mm/s and 2°/s); the
+# initializer's windows at most 0.15; noise-only recordings a tenth of that. The fixed rig
+# errors are mostly absorbed by the pose (they bias it instead: ``rig_error_covariance``), so
+# a good fit is well below 1; 5 is 7× the largest one seen, and a reading the screen let through
+# (e.g. 0.9 T) or a pose that does not explain the data is far above it.
+MAX_REDUCED_CHI2 = 5.0
+
+
 @dataclass(frozen=True)
 class QualityGate:
-    max_reduced_chi2: float = 1000.0  # χ²/dof above this is no longer noise and rig error
+    max_reduced_chi2: float = MAX_REDUCED_CHI2  # χ²/dof above this is no longer noise and rig error
     max_position_sigma: float = 2e-3  # m, worst-direction σ of a usable position
     max_rotation_sigma: float = np.radians(3.0)  # rad, worst-direction σ of a usable orientation
 
 
-# One block's estimate (the smoother's, a chain pose of the batch). Under the realistic error
-# budget a block's χ²/dof is 4.5 at the median and 108 at p99 (residuals are rig errors the noise
-# model leaves out); the two smoother estimates > 15 mm off in 6,000 had 77 and 155
-# (benchmarks/bench_quality.py). Above 150, 0.5 % of accurate estimates fail. The batch keeps
-# ``QualityGate()``'s 1000: its chain is smoothed over the whole recording, and at 150 a quarter
-# of the blocks of a sensor turning 2°/s (accurate to 3 mm) would fail on the in-block motion.
-BLOCK_GATE = QualityGate(max_reduced_chi2=150.0)
+# One block's estimate (the smoother's). Its reported σ includes the rig errors' share over the
+# lag (``magfg.estimators.noise.rig_error_covariance``): 1.9 mm at the median, 2.9 mm at p90 of
+# smoother estimates under the realistic budget (bench_noise.py); at 3 mm 93 % of them pass, with
+# errors of 3.7 mm at p95. (The batch's chain poses, judged by ``QualityGate()``, report the
+# noise model's σ alone, and the batch's start-up uses the gate's limits to pick determined poses.)
+BLOCK_GATE = QualityGate(max_position_sigma=3e-3)
 
 
 def reduced_chi2(chi2, rows):

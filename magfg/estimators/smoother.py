@@ -8,11 +8,12 @@ of the newest key with its marginal covariance is returned — the real-time ans
 
 No prior pose is needed: until the first fix, blocks are collected and handed to the
 ``GlobalInitializer`` after each block. If tracking is lost (the newest blocks fit far
-worse than sensor noise allows, e.g. after a large unmodelled motion), the smoother
+worse than the noise model allows, e.g. after a large unmodelled motion), the smoother
 restarts the search with the most recent blocks.
 
 Every estimate is judged before it is returned (``magfg.estimators.quality``): its own
-block's χ² at the estimate, and the marginal information (inverse covariance) of the key.
+block's χ² at the estimate, and the marginal information (inverse covariance) of the key, whose
+covariance includes the bias the rig's unknown errors cause over the lag (``rig_error_covariance``).
 A key whose own block kept no field reading (all saturated or rejected as outliers) is
 carried by the motion prior alone: ``no_data`` or ``outlier_rejected``, never ``ok``.
 """
@@ -26,9 +27,9 @@ from magfg.estimators.blocks import BlockBuilder
 from magfg.core.estimate import Estimate
 from magfg.estimators.graph_factors import block_factors
 from magfg.estimators.initializer import GlobalInitializer
-from magfg.estimators.noise import graph_noise
+from magfg.estimators.noise import graph_noise, rig_error_covariance, rig_error_terms
 from magfg.estimators.outliers import SampleScreen
-from magfg.estimators.quality import BLOCK_GATE, QualityGate, assess_estimate, inflated
+from magfg.estimators.quality import BLOCK_GATE, MAX_REDUCED_CHI2, QualityGate, assess_estimate, inflated
 from magfg.core.sample import SampleAccount
 
 
@@ -40,7 +41,7 @@ class SmootherSettings:
     robust: str | None = None  # None, "huber" or "cauchy"
     process_noise_scale: float = 1.0  # × the paper's Qn density
     init_window: float = 4.0  # s of most recent blocks given to the initializer
-    lost_reduced_chi2: float = 1000.0  # a block fitting worse than this is an outlier ...
+    lost_reduced_chi2: float = MAX_REDUCED_CHI2  # a block fitting worse than this is an outlier ...
     lost_after: int = 3  # ... and this many in a row mean the track is lost
     relinearize_threshold: float = 1e-3  # rad / m, iSAM2
     gate: QualityGate = BLOCK_GATE  # the check of every estimate
@@ -89,6 +90,7 @@ class FixedLagLocalizer:
         self._last_pose = None
         self._bad_blocks = 0
         self._newest_factors = []
+        self._recent = []  # (t, rig_error_terms) of the blocks within the lag: the rig errors' share of the covariance
 
     def push(self, sample):
         self._builder.add(sample)
@@ -151,6 +153,11 @@ class FixedLagLocalizer:
         self._newest_chi2, self._newest_rows = self._own_chi2()
         covariance = inflated(np.asarray(self._smoother.marginalCovariance(self._last_key)),
                               self._newest_chi2, self._newest_rows)
+        rotation, position = self._last_pose.rotation().matrix(), np.asarray(self._last_pose.translation())
+        self._recent = [(t, terms) for t, terms in self._recent if t > self._last_t - self.settings.lag]
+        self._recent += [(b.t, rig_error_terms(self.noise, rotation, position, b, self.epm_moment, self.rig.up_world))
+                         for b in blocks]
+        covariance = covariance + rig_error_covariance(self.noise, *map(sum, zip(*(terms for _, terms in self._recent))))
         newest = blocks[-1]
         quality, reason = assess_estimate(self._newest_chi2, self._newest_rows, _information(covariance),
                                           newest.n_configurations, newest.dropped, self.settings.gate)
