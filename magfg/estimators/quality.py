@@ -23,11 +23,11 @@ from magfg.core.estimate import NO_DATA, OK, OUTLIER_REJECTED, POOR_FIT, UNOBSER
 
 # χ²/dof above which a fit is not the noise model's (rig.toml [factor_graph]: sensor noise and
 # the field's relative model and rig error). Measured with the realistic error budget, m = 2,
-# 30 s (benchmarks/bench_noise.py --chi2): a smoother block's χ²/dof is 0.005 at the median and
-# at most 0.57 (static sensor), 0.05 and at most 0.69 (drifting 0.1 mm/s and 2°/s); the
-# initializer's windows at most 0.15; noise-only recordings a tenth of that. The fixed rig
+# 30 s, 20 rigs (benchmarks/bench_noise.py --chi2): a smoother block's χ²/dof is 0.005 at the
+# median and at most 0.57 (static sensor), 0.055 and at most 0.86 (drifting 0.1 mm/s and 2°/s);
+# the initializer's windows at most 0.15; noise-only recordings a tenth of that. The fixed rig
 # errors are mostly absorbed by the pose (they bias it instead: ``rig_error_covariance``), so
-# a good fit is well below 1; 5 is 7× the largest one seen, and a reading the screen let through
+# a good fit is well below 1; 5 is 6× the largest one seen, and a reading the screen let through
 # (e.g. 0.9 T) or a pose that does not explain the data is far above it.
 MAX_REDUCED_CHI2 = 5.0
 
