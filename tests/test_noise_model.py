@@ -7,6 +7,8 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
+from magfg.core.rig_calibration import RigCalibration
+from magfg.io.rig_file import calibration_section
 from magfg.core.rig import RigFileError, load_rig, rig_file
 from magfg.estimators.batch import batch_refine
 from magfg.estimators.blocks import blocks_of
@@ -46,7 +48,7 @@ def test_the_field_sigma_follows_the_rig_files_model_and_calibration_errors(tmp_
     magnitude = np.linalg.norm(field, axis=1, keepdims=True)
     dipole = rig_with(tmp_path, {'field_model = "cylinder"': 'field_model = "dipole"',
                                  "dipole = 0.014": "dipole = 0.02"},
-                      "\n[calibration]\nfield_relative_error = 0.003\n")
+                      "\n" + calibration_section(RigCalibration.identity(2), 0.003))
     expected = np.hypot(sensor_sigma(dipole), np.hypot(0.02, 0.003) * magnitude)
     np.testing.assert_allclose(graph_noise(dipole).field_sigmas(field), np.broadcast_to(expected, field.shape), rtol=1e-12)
     cylinder = rig_with(tmp_path, {'assumed_errors = "realistic"': 'assumed_errors = "none"'})
@@ -91,7 +93,7 @@ def test_the_budgets_relative_error_matches_a_monte_carlo_over_the_workspace(rig
     ({"dipole = 0.014": "dipole = -0.01"}, "", "model_relative_error"),
     ({"model_relative_error = { cylinder = 0.0, dipole = 0.014 }": "model_relative_error = { cylinder = 0.0 }"}, "",
      "model_relative_error"),
-    ({}, "\n[calibration]\nfield_relative_error = -1.0\n", "[calibration] field_relative_error"),
+    ({}, "\n" + calibration_section(RigCalibration.identity(2), -1.0), "[calibration] field_relative_error"),
 ])
 def test_a_bad_factor_graph_entry_is_refused_by_name(tmp_path, replacements, extra, named):
     with pytest.raises(RigFileError, match=r"rig0\.toml") as error:

@@ -9,6 +9,7 @@ import pytest
 from scipy.stats import chi2 as chi_square
 
 from factors.lie import so3_exp, so3_log
+from magfg.core.rig_calibration import RigCalibration
 from magfg.calibration.rig_session import (CalibrationRefused, Segment, _Model, _quaternion_matrices, calibrate_rig,
                                            parameter_vector)
 from magfg.cli import main
@@ -152,7 +153,8 @@ def test_the_written_rig_file_round_trips_the_calibration_exactly(calibrated_rig
     # Everything else is the input rig file's; calibrating again replaces the section.
     assert out.read_text().startswith(rig_file().read_text().rstrip("\n"))
     again = with_calibration(out.read_text(), calibration_section(result.calibration, 0.5))
-    assert again.count("[calibration]") == 1 and again.count("[[calibration.epm]]") == 2
+    headers = [line.split("#")[0].strip() for line in again.splitlines()]
+    assert headers.count("[calibration]") == 1 and headers.count("[[calibration.epm]]") == 2
     assert again.startswith(rig_file().read_text().rstrip("\n"))
 
 
@@ -193,7 +195,8 @@ def test_the_online_estimators_see_the_calibrated_samples(rig):
     corrected = corrected_recording(rec, rec.truth_rig)
     by_rig = run_online(make_online_estimator("smoother", rig.with_calibration(rec.truth_rig), rec.epm_moment), rec,
                         progress=False)
-    by_hand = run_online(make_online_estimator("smoother", rig, corrected.epm_moment), corrected, progress=False)
+    exact = rig.with_calibration(RigCalibration.identity(rec.n_epms))  # the same field noise as the oracle's
+    by_hand = run_online(make_online_estimator("smoother", exact, corrected.epm_moment), corrected, progress=False)
     assert len(by_rig) == len(by_hand)
     assert np.allclose(by_rig[-1].position, by_hand[-1].position, atol=1e-9)
 

@@ -33,7 +33,7 @@ refused, saying how many poses would do.
 """
 
 import math
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field
 
 import gtsam
 import numpy as np
@@ -57,7 +57,6 @@ SELF_CALIBRATION_POSES = 3
 MAX_REDUCED_CHI2 = 1000.0  # residuals of ~30 σ are no rig error but a wrong pose or model (as the batch's misfit)
 CHUNK = 500  # samples per factor of a tracked session
 MIN_SAMPLES_PER_POSE = 10  # usable field samples a self-calibration pose needs
-START_FIELD_RELATIVE_ERROR = 0.01  # relative field error the poses' starts allow for (the rig is uncalibrated)
 START_SETTINGS = InitializerSettings(candidates=1024, max_position_sigma=0.02, max_rotation_sigma=math.radians(10.0))
 INIT_SAMPLES = 20  # of them, evenly spread, give the pose its start (the global initializer; its cost grows with them)
 
@@ -384,15 +383,15 @@ def calibrate_rig(recordings, rig, budget="realistic", poses=None):
             raise ValueError("a recording of the session has no truth/ poses: give the tour's pose count "
                              "(--poses K) to self-calibrate, or record the tracker's poses")
     m = len(epm_moment)
-    model = _Model(rig, epm_moment)
+    nominal = rig.with_calibration(None)
+    model = _Model(nominal.assuming_errors("none"), epm_moment)  # the rig errors are unknowns here, not noise
     keys = _keys(m)
     graph = _priors(keys, m, budget)
     values = _initial(keys, m)
     accounts, segments, pose_keys, used = [], [], [], 0
-    # The poses' starts come from the uncalibrated rig (its field off by up to a few 0.1 %) and
-    # need only be in the joint solve's basin.
-    initializer = GlobalInitializer(replace(rig, factor_graph_field_relative_error=max(
-        rig.factor_graph_field_relative_error, START_FIELD_RELATIVE_ERROR)), epm_moment, START_SETTINGS)
+    # The poses' starts come from the uncalibrated rig, its field noise allowing for the budget's
+    # errors; they need only be in the joint solve's basin.
+    initializer = GlobalInitializer(nominal.assuming_errors(budget.name), epm_moment, START_SETTINGS)
     for recording in recordings:
         account = SampleAccount()
         field_ok, accel_ok = _screened(recording, rig, account)

@@ -159,10 +159,12 @@ class Rig:
             raise ValueError(f"unknown field model {name!r}; choose one of {', '.join(FIELD_MODELS)}")
         return replace(self, epm=replace(self.epm, field_model=name))
 
-    def with_calibration(self, calibration, field_relative_error=None):
+    def with_calibration(self, calibration, field_relative_error=0.0):
         """This rig with ``calibration`` (a ``RigCalibration``, or None for the nominal rig) as its
-        [calibration]: e.g. a simulation's true rig errors handed to the estimators (an oracle)."""
-        return replace(self, calibration=calibration, calibration_field_relative_error=field_relative_error)
+        [calibration], leaving ``field_relative_error`` of the field unexplained (default 0: exact,
+        e.g. a simulation's true rig errors handed to the estimators, an oracle)."""
+        return replace(self, calibration=calibration,
+                       calibration_field_relative_error=None if calibration is None else float(field_relative_error))
 
     def assuming_errors(self, name):
         """This rig with its uncalibrated errors assumed to be those of budget ``name`` (e.g. "none":
