@@ -11,6 +11,9 @@ which checks shape and finiteness before handing it over.
 - ``stacked_block_factor``: all n configurations of a block in one vectorized callback,
   rows [norm_1 … norm_n (optional), field_1 … field_n]; it linearizes identically to the
   per-configuration factors (with Gaussian noise) at about 1/n of the Python overhead.
+- ``calibrated_block_factor``: the stacked block's field rows on three keys — the pose, the
+  Hall offset (Vector3, T, sensor frame) and the EPMs' moment scales (Vector m) — for a
+  smoother that calibrates the rig as it goes.
 - ``gravity_factor``: the unit up direction, 3 rows (dimensionless).
 
 The magnetic factors take ``field_model``, the EPMs' world-frame field model
@@ -21,17 +24,17 @@ import gtsam
 import numpy as np
 
 from factors.dipole import summed_field_world
-from factors.models import field_and_norm_in_sensor, field_in_sensor, field_norm, gravity_direction
+from factors.models import calibrated_field_in_sensor, field_and_norm_in_sensor, field_in_sensor, field_norm, gravity_direction
 
 
-def _fill_jacobian(H, J, rows):
-    """Hand a (rows, 6) Jacobian to GTSAM after checking it; refuse anything else."""
+def _fill_jacobian(H, J, rows, columns=6, index=0):
+    """Hand a (rows, columns) Jacobian of key ``index`` to GTSAM after checking it; refuse anything else."""
     J = np.ascontiguousarray(J, dtype=float)
-    if J.shape != (rows, 6):
-        raise ValueError(f"factor Jacobian has shape {J.shape}, expected ({rows}, 6)")
+    if J.shape != (rows, columns):
+        raise ValueError(f"factor Jacobian has shape {J.shape}, expected ({rows}, {columns})")
     if not np.all(np.isfinite(J)):
         raise ValueError("factor Jacobian is not finite")
-    H[0] = J
+    H[index] = J
 
 
 def noise_model(sigmas, robust=None, robust_threshold=1.345):
@@ -119,6 +122,40 @@ def stacked_block_factor(key, mag_sensor, epm_position, epm_axis, epm_moment, no
         return residual
 
     return gtsam.CustomFactor(noise, [key], error)
+
+
+def calibrated_block_factor(pose_key, offset_key, scale_key, mag_sensor, epm_position, epm_axis, epm_moment, noise,
+                            field_model=summed_field_world):
+    """All n configurations of a block against Rᵀ Σ_j s_j B_j(p) + o (``calibrated_field_in_sensor``):
+    mag_sensor (n, 3) T, epm_position and epm_axis (n, m, 3) world, epm_moment (m,) the reported
+    moments. Keys: Pose3, Hall offset o (Vector3, T, sensor frame), moment scales s (Vector m).
+    3n rows, fields only."""
+    measured = np.asarray(mag_sensor, dtype=float).copy()
+    epm = _frozen(epm_position, epm_axis, epm_moment)
+    n, m = len(measured), len(epm[2])
+    linearized = {}  # the last linearization point and its result: iSAM2 re-eliminating asks for it again
+
+    def error(this, values, H):
+        keys = this.keys()
+        R, p = _pose_arrays(values, keys[0])
+        offset, scale = values.atVector(keys[1]), values.atVector(keys[2])
+        if offset.shape != (3,) or scale.shape != (m,):
+            raise ValueError(f"calibration values have shapes {offset.shape} and {scale.shape}, expected (3,) and ({m},)")
+        point = np.concatenate([R.ravel(), p, offset, scale])
+        if H is not None and "point" in linearized and np.array_equal(point, linearized["point"]):
+            residual, jacobians = linearized["result"]
+        else:
+            field, J_pose, J_offset, J_scale = calibrated_field_in_sensor(R, p, *epm, scale, offset, field_model)
+            residual = (field - measured).ravel()
+            jacobians = (J_pose.reshape(3 * n, 6), np.tile(J_offset, (n, 1)), J_scale.reshape(3 * n, m))
+            if H is not None:
+                linearized.update(point=point, result=(residual, jacobians))
+        if H is not None:
+            for index, (J, columns) in enumerate(zip(jacobians, (6, 3, m))):
+                _fill_jacobian(H, J, 3 * n, columns, index)
+        return residual
+
+    return gtsam.CustomFactor(noise, [pose_key, offset_key, scale_key], error)
 
 
 def gravity_factor(key, up_measured_sensor, up_world, noise):

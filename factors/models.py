@@ -75,3 +75,35 @@ def gravity_direction(R, up_world):
     up_sensor = _rotate_to_sensor(R, np.broadcast_to(up_world, R.shape[:-1]))
     d_rotation = hat(up_sensor)
     return up_sensor, np.concatenate([d_rotation, np.zeros_like(d_rotation)], axis=-1)
+
+
+def per_epm_fields(position, epm_position, epm_axis, epm_moment, field_model=summed_field_world):
+    """Each EPM's own world-frame field at ``position`` and its gradient, in one model call.
+
+    EPM arrays as in ``factors.dipole.summed_field_world``; every EPM is handed to the model
+    as a one-magnet rig on its own axis. Returns fields (..., m, 3) T and gradients
+    (..., m, 3, 3) T/m; their sums over the EPM axis are the summed model's field and gradient.
+    """
+    position = np.asarray(position, dtype=float)[..., None, :]
+    moment = np.asarray(epm_moment, dtype=float)[..., None]
+    return field_model(position, np.asarray(epm_position, dtype=float)[..., None, :],
+                       np.asarray(epm_axis, dtype=float)[..., None, :], moment)
+
+
+def calibrated_field_in_sensor(R, p, epm_position, epm_axis, epm_moment, moment_scale, hall_offset,
+                               field_model=summed_field_world):
+    """Hall reading model with a self-calibrated rig, Rᵀ Σ_j s_j B_j(p) + o, and its Jacobians.
+
+    moment_scale s (m,) multiplies each EPM's reported moment (dimensionless); hall_offset o
+    (3,) T is added in the sensor frame. Returns the field (..., 3) T and the Jacobians with
+    respect to the pose (..., 3, 6), the offset (3, 3) (the identity) and the scales
+    (..., 3, m): column j is Rᵀ B_j(p), the EPM's own field at its reported moment.
+    """
+    R = np.asarray(R, dtype=float)
+    fields, gradients = per_epm_fields(p, epm_position, epm_axis, epm_moment, field_model)
+    scale = np.asarray(moment_scale, dtype=float)
+    field_world = np.einsum("...mi,m->...i", fields, scale)
+    gradient_world = np.einsum("...mij,m->...ij", gradients, scale)
+    field_sensor, J_pose = _field_rows(R, field_world, gradient_world)
+    J_scale = np.einsum("...ji,...mj->...im", R, fields)
+    return field_sensor + np.asarray(hall_offset, dtype=float), J_pose, np.eye(3), J_scale

@@ -8,10 +8,11 @@ from magfg.core.estimate import quality_summary
 from magfg.estimators.batch import batch_refine
 from magfg.io.estimates import write_estimates_csv
 from magfg.core.evaluation import evaluate
-from magfg.estimators.online import ONLINE_METHODS, make_online_estimator, run_online
+from magfg.estimators.online import ONLINE_METHODS, ContinuityChecked, make_online_estimator, run_online
 from magfg.io.recording import read_recording
 from magfg.core.rig import load_rig
-from magfg.estimators.smoother import SmootherSettings
+from magfg.estimators.self_calibration import require_params
+from magfg.estimators.smoother import FixedLagLocalizer, SmootherSettings
 
 METHODS = ONLINE_METHODS + ("batch",)
 
@@ -28,20 +29,29 @@ def configure(parser):
                         help=f"smoother only: window in s (default {SmootherSettings.lag:g})")
     parser.add_argument("--static", action="store_true", default=None,
                         help="batch only: the sensor did not move (tight pose chain)")
+    parser.add_argument("--self-calibrate", action="store_true", default=None,
+                        help="smoother only: track the Hall offset and each EPM's moment scale as slowly varying "
+                             "variables (rig file [self_calibration]) and report their final estimate")
     parser.add_argument("--out", help="estimate CSV to write (t,x,y,z,qw,qx,qy,qz, covariance)")
     parser.add_argument("--quiet", action="store_true", help="no progress bar")
     add_rig_option(parser)
 
 
-def localize(recording, method, block, lag=None, static=False, progress=True, rig=None):
-    """Estimates, the sample account and notes (lines) for ``recording`` on ``rig`` (default: the shipped one)."""
+def localize(recording, method, block, lag=None, static=False, progress=True, rig=None, self_calibrate=False):
+    """Estimates, the sample account and notes (lines) for ``recording`` on ``rig`` (default: the shipped one);
+    ``self_calibrate``: the smoother tracks the Hall offset and moment scales too (``SmootherSettings``)."""
     rig = rig or load_rig()
     if method == "batch":
         result = batch_refine(recording, rig, block=block, static=static)
         notes = [f"fix from the first {result.init_blocks} block(s) ({result.init.configurations} configurations), "
                  f"LM converged in {result.iterations} iterations"]
         return result.estimates, result.account, notes
-    estimator = make_online_estimator(method, rig, recording.epm_moment, block=block, lag=lag)
+    if self_calibrate:
+        settings = SmootherSettings(self_calibrate=True)
+        estimator = ContinuityChecked(FixedLagLocalizer(rig, recording.epm_moment, block=block, lag=lag,
+                                                        settings=settings), rig.robot)
+    else:
+        estimator = make_online_estimator(method, rig, recording.epm_moment, block=block, lag=lag)
     estimates = run_online(estimator, recording, progress=progress)
     notes = []
     if getattr(estimator, "diverged", False):
@@ -51,23 +61,29 @@ def localize(recording, method, block, lag=None, static=False, progress=True, ri
             notes.append(f"no fix: {estimator.last_init.reason if estimator.last_init else 'not enough data'}")
         else:
             notes.append(f"first fix at t = {estimates[0].t:.2f} s; {estimator.fixes} fix(es); status {estimator.status}")
+    if self_calibrate:
+        state = estimator.calibration_state()
+        notes.extend(["no self-calibration estimate: no fix since the last loss of track"] if state is None
+                     else state.summary_lines())
     return estimates, estimator.account, notes
 
 
 def check_args(args):
     """Refuse options that do not apply to --method and outputs that would overwrite the input."""
-    refuse_inapplicable({"--lag": (args.lag, ("smoother",)), "--static": (args.static, ("batch",))},
-                        args.method, "--method")
+    refuse_inapplicable({"--lag": (args.lag, ("smoother",)), "--static": (args.static, ("batch",)),
+                         "--self-calibrate": (args.self_calibrate, ("smoother",))}, args.method, "--method")
     output_file(args.out, "--out", inputs=[args.recording])
 
 
 def run(args):
     check_args(args)
     rig = rig_from_args(args)
+    if args.self_calibrate:
+        require_params(rig)  # a --rig file without [self_calibration] fails here, by name
     recording = read_recording(args.recording)
     start = time.perf_counter()
     estimates, account, notes = localize(recording, args.method, args.block, lag=args.lag, static=bool(args.static),
-                                         progress=not args.quiet, rig=rig)
+                                         progress=not args.quiet, rig=rig, self_calibrate=bool(args.self_calibrate))
     elapsed = time.perf_counter() - start
     if args.out is not None:
         write_estimates_csv(args.out, estimates)

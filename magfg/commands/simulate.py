@@ -8,6 +8,7 @@ from factors.field_model import FIELD_MODELS
 from magfg.io.recording import write_recording
 from magfg.core.rig import load_rig
 from magfg.sim.sensor_motion import MOTIONS, MotionSpec
+from magfg.sim.sensor_model import RigDrift
 from magfg.sim.simulator import SimulationSpec, simulate
 
 
@@ -43,6 +44,16 @@ def configure(parser):
     add_rig_option(parser)
     parser.add_argument("--position", type=finite, nargs=3, metavar=("X", "Y", "Z"),
                         help="sensor position in m, world frame (default random in the workspace)")
+    drift = parser.add_argument_group("rig drift during the recording (default none)")
+    drift.add_argument("--moment-drift", type=finite, default=None, metavar="PCT",
+                       help="every EPM's moment changes linearly by PCT %% from the first sample to the last "
+                            "(-2: the magnets warm and lose 2 %%)")
+    drift.add_argument("--moment-step", type=finite, default=None, metavar="PCT",
+                       help="every EPM's moment steps by PCT %% at --drift-time")
+    drift.add_argument("--hall-step", type=finite, nargs=3, default=None, metavar=("UX", "UY", "UZ"),
+                       help="the Hall offset steps by this vector in µT, sensor frame, at --drift-time")
+    drift.add_argument("--drift-time", type=non_negative, default=None, metavar="S",
+                       help="time of the steps in s from the first sample (default: mid-recording)")
 
 
 def spec_from_args(args):
@@ -55,8 +66,18 @@ def spec_from_args(args):
         n_epms=args.epms, seconds=args.seconds, rate=args.rate, seed=args.seed,
         motion=MotionSpec(kind=args.motion, **overrides), errors=args.errors, rig_seed=args.rig_seed,
         field_model=args.field_model,
-        position=None if args.position is None else np.array(args.position),
+        position=None if args.position is None else np.array(args.position), drift=drift_from_args(args),
     )
+
+
+def drift_from_args(args):
+    """The RigDrift the drift options ask for, or None; --drift-time without a step is a ValueError."""
+    if args.moment_drift is None and args.moment_step is None and args.hall_step is None:
+        if args.drift_time is not None:
+            raise ValueError("--drift-time needs --moment-step or --hall-step")
+        return None
+    return RigDrift(moment_ramp=(args.moment_drift or 0.0) / 100.0, moment_step=(args.moment_step or 0.0) / 100.0,
+                    hall_step=tuple(1e-6 * np.array(args.hall_step or (0.0, 0.0, 0.0))), step_time=args.drift_time)
 
 
 def run(args):

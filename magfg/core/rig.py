@@ -94,6 +94,21 @@ class RobotLimits:
 
 
 @dataclass(frozen=True)
+class SelfCalibrationParams:
+    """Priors and random-walk densities of the self-calibrating smoother (rig.toml [self_calibration])."""
+
+    moment_scale_prior: float  # relative σ of each EPM's moment scale at the start
+    hall_offset_prior: float  # T, σ per sensor axis of the Hall offset at the start
+    moment_scale_drift: float  # per √s, random walk of each moment scale
+    hall_offset_drift: float  # T/√s, random walk of the Hall offset per axis
+
+    def __post_init__(self):
+        for name, value in vars(self).items():
+            if not (isinstance(value, (int, float)) and np.isfinite(value) and value > 0):
+                raise ValueError(f"[self_calibration] {name} must be a positive number, got {value!r}")
+
+
+@dataclass(frozen=True)
 class Rig:
     workspace_side: float  # m, cube centred on the world origin
     epm: EPMSpec
@@ -106,6 +121,7 @@ class Rig:
     error_budgets: dict  # name -> ErrorBudget
     factor_graph_field_relative_error: float  # relative field-model error the factor graph allows for
     robot: RobotLimits
+    self_calibration: SelfCalibrationParams | None  # None: the rig file has no [self_calibration]
 
     @property
     def up_world(self):
@@ -176,6 +192,7 @@ def _read_rig(text):
         error_budgets={name: ErrorBudget(name=name, **v) for name, v in raw["errors"].items()},
         factor_graph_field_relative_error=raw["factor_graph"]["field_relative_error"],
         robot=RobotLimits(**raw["robot"]),
+        self_calibration=SelfCalibrationParams(**raw["self_calibration"]) if "self_calibration" in raw else None,
     )
 
 

@@ -15,6 +15,10 @@ Every estimate is judged before it is returned (``magfg.estimators.quality``): i
 block's χ² at the estimate, and the marginal information (inverse covariance) of the key.
 A key whose own block kept no field reading (all saturated or rejected as outliers) is
 carried by the motion prior alone: ``no_data`` or ``outlier_rejected``, never ``ok``.
+
+With ``SmootherSettings(self_calibrate=True)`` every block key also gets the rig's Hall offset
+and EPM moment scales as slowly varying keys (``magfg.estimators.self_calibration``), and
+``calibration_state()`` returns their current estimate with σs.
 """
 
 from dataclasses import dataclass, replace
@@ -29,6 +33,7 @@ from magfg.estimators.initializer import GlobalInitializer
 from magfg.estimators.noise import graph_noise
 from magfg.estimators.outliers import SampleScreen
 from magfg.estimators.quality import BLOCK_GATE, QualityGate, assess_estimate, inflated
+from magfg.estimators.self_calibration import CalibrationChain, calibrated_block_factors, require_params
 from magfg.core.sample import SampleAccount
 
 
@@ -44,6 +49,7 @@ class SmootherSettings:
     lost_after: int = 3  # ... and this many in a row mean the track is lost
     relinearize_threshold: float = 1e-3  # rad / m, iSAM2
     gate: QualityGate = BLOCK_GATE  # the check of every estimate
+    self_calibrate: bool = False  # estimate the Hall offset and EPM moment scales as slowly varying keys
 
 
 def motion_noise(noise, dt, scale=1.0):
@@ -68,6 +74,11 @@ class FixedLagLocalizer:
         if settings.lag <= 0:
             raise ValueError(f"lag must be positive seconds, got {settings.lag}")
         self.settings = settings
+        if settings.self_calibrate:
+            require_params(rig)
+            if settings.with_norm or not settings.stacked:
+                raise ValueError("self-calibration uses the stacked field factor without norm rows "
+                                 "(stacked=True, with_norm=False)")
         self.noise = graph_noise(rig)
         self.initializer = initializer or GlobalInitializer(rig, self.epm_moment)
         self.account = SampleAccount()
@@ -80,6 +91,7 @@ class FixedLagLocalizer:
         self._reset_graph()
 
     def _reset_graph(self):
+        self._calibration = self._new_calibration_chain()
         params = gtsam.ISAM2Params()
         params.setRelinearizeThreshold(self.settings.relinearize_threshold)
         self._smoother = gtsam.IncrementalFixedLagSmoother(self.settings.lag, params)
@@ -89,6 +101,23 @@ class FixedLagLocalizer:
         self._last_pose = None
         self._bad_blocks = 0
         self._newest_factors = []
+
+    def _new_calibration_chain(self):
+        """None without self-calibration; else the chain of a fresh graph: from the reported rig at
+        the start, from the last estimate after a lost track (``CalibrationChain.restarted``)."""
+        if not self.settings.self_calibrate:
+            return None
+        previous = getattr(self, "_calibration", None)
+        if previous is not None and previous.keys is not None:
+            return previous.restarted()
+        return CalibrationChain(self.rig.self_calibration, len(self.epm_moment))
+
+    def calibration_state(self):
+        """The current ``CalibrationState`` (Hall offset, moment scales, σs), or None without
+        self-calibration or before the first fix of the current graph."""
+        if self._calibration is None or self._calibration.keys is None:
+            return None
+        return self._calibration.state(self._smoother)
 
     def push(self, sample):
         self._builder.add(sample)
@@ -135,9 +164,15 @@ class FixedLagLocalizer:
         for block in blocks:
             key = gtsam.symbol("x", self._key_index)
             self._key_index += 1
-            self._newest_factors = block_factors(key, block, self.epm_moment, self.noise, self.rig.up_world,
-                                                 field_model=self.rig.field_model, stacked=self.settings.stacked,
-                                                 with_norm=self.settings.with_norm, robust=self.settings.robust)
+            if self._calibration is None:
+                self._newest_factors = block_factors(key, block, self.epm_moment, self.noise, self.rig.up_world,
+                                                     field_model=self.rig.field_model, stacked=self.settings.stacked,
+                                                     with_norm=self.settings.with_norm, robust=self.settings.robust)
+            else:
+                keys = (key,) + self._calibration.add(self._key_index - 1, block.t, graph, values, stamps)
+                self._newest_factors = calibrated_block_factors(keys, block, self.epm_moment, self.noise,
+                                                                self.rig.up_world, field_model=self.rig.field_model,
+                                                                robust=self.settings.robust)
             for factor in self._newest_factors:
                 graph.add(factor)
             if self._last_key is not None:
@@ -148,6 +183,8 @@ class FixedLagLocalizer:
             self._last_key, self._last_t = key, block.t
         self._smoother.update(graph, values, stamps)
         self._last_pose = self._smoother.calculateEstimatePose3(self._last_key)
+        if self._calibration is not None:
+            self._calibration.update_guess(self._smoother)
         self._newest_chi2, self._newest_rows = self._own_chi2()
         covariance = inflated(np.asarray(self._smoother.marginalCovariance(self._last_key)),
                               self._newest_chi2, self._newest_rows)
@@ -162,6 +199,9 @@ class FixedLagLocalizer:
         """(χ², rows) of the newest block's own factors at its current estimate."""
         values = gtsam.Values()
         values.insert(self._last_key, self._last_pose)
+        if self._calibration is not None:
+            for key, value in zip(self._calibration.keys, self._calibration.guess):
+                values.insert(key, value)
         rows = sum(f.dim() for f in self._newest_factors)
         return 2.0 * sum(f.error(values) for f in self._newest_factors), rows
 

@@ -3,8 +3,11 @@
 ``draw_errors`` samples the fixed, unknown-to-the-estimator errors of one recording from
 an error budget (rig.toml [errors.*]) as a ``RigCalibration`` (true = corrected(reported)); ``read_sensors`` turns true poses and true EPM
 states into accelerometer and Hall readings, quantized to the LSB and saturated at the
-range, with saturated samples flagged.
+range, with saturated samples flagged. A ``RigDrift`` makes the rig change during the
+recording (moments warming, a Hall offset step) on top of those fixed errors.
 """
+
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -26,6 +29,42 @@ def draw_errors(budget, n_epms, rng):
     )
 
 
+@dataclass(frozen=True)
+class RigDrift:
+    """How the rig changes during a recording, on top of its fixed errors (every EPM alike).
+
+    moment_ramp: relative change of each moment from the first sample to the last, linear
+    (−0.02: the magnets lose 2 %); moment_step: relative change at step_time; hall_step (3,) T:
+    a step of the Hall offset (sensor frame) at step_time; step_time in s from the first
+    sample (None: mid-recording).
+    """
+
+    moment_ramp: float = 0.0
+    moment_step: float = 0.0
+    hall_step: tuple = (0.0, 0.0, 0.0)
+    step_time: float | None = None
+
+    def __post_init__(self):
+        step = np.array(self.hall_step, dtype=float)
+        if step.shape != (3,) or not np.all(np.isfinite(step)):
+            raise ValueError(f"hall_step must be 3 finite numbers (T), got {self.hall_step!r}")
+        for name in ("moment_ramp", "moment_step"):
+            if not np.isfinite(getattr(self, name)) or getattr(self, name) <= -1.0:
+                raise ValueError(f"{name} must be a finite relative change above −1, got {getattr(self, name)!r}")
+        if self.step_time is not None and not (np.isfinite(self.step_time) and self.step_time >= 0):
+            raise ValueError(f"step_time must be a non-negative number of seconds, got {self.step_time!r}")
+        object.__setattr__(self, "hall_step", tuple(float(v) for v in step))
+
+    def series(self, t):
+        """Per sample of times t (N,) s: the moment factor (N,) (× every true moment) and the Hall
+        offset change (N, 3) T, sensor frame."""
+        t = np.asarray(t, dtype=float) - t[0]
+        span = t[-1] if t[-1] > 0 else 1.0
+        after = t >= (0.5 * t[-1] if self.step_time is None else self.step_time)
+        factor = (1.0 + self.moment_ramp * t / span) * np.where(after, 1.0 + self.moment_step, 1.0)
+        return factor, after[:, None] * np.array(self.hall_step)
+
+
 def quantize_and_saturate(value, lsb, full_range):
     """Round to the LSB and clip at ±range; returns (reading, saturated (N,) bool)."""
     saturated = np.any(np.abs(value) >= full_range, axis=-1)
@@ -33,20 +72,25 @@ def quantize_and_saturate(value, lsb, full_range):
     return reading, saturated
 
 
-def read_sensors(rig, rotation, position, epm_position, epm_axis, epm_moment, errors, rng):
+def read_sensors(rig, rotation, position, epm_position, epm_axis, epm_moment, errors, rng, drift=None):
     """Simulated readings for true poses (N, 3, 3), (N, 3) and reported EPM states.
 
     epm_position (N, m, 3) m and epm_axis (N, m, 3) are what the arms report; the field is
     computed from the true EPM states implied by ``errors`` with the rig's model
     (``rig.true_field_model``: the exact cylinder unless the rig says dipole). Returns a dict with accel
-    (N, 3) m/s² and mag (N, 3) T in the sensor frame, and their saturation flags.
+    (N, 3) m/s² and mag (N, 3) T in the sensor frame, and their saturation flags. ``drift``:
+    (moment factor (N,), Hall offset change (N, 3) T) from ``RigDrift.series``, or None.
     """
     true_epm_position = epm_position + errors.epm_position
     true_epm_axis = np.einsum("mij,nmj->nmi", errors.epm_axis_rotation, epm_axis)
     true_moment = epm_moment * errors.moment_scale
+    offset_change = 0.0
+    if drift is not None:
+        factor, offset_change = drift
+        true_moment = true_moment * np.asarray(factor)[:, None]  # (N, m)
     field_world, _ = rig.true_field_model(position, true_epm_position, true_epm_axis, true_moment)
     field_sensor = np.einsum("nji,nj->ni", rotation, field_world)
-    mag_true = field_sensor @ errors.hall_matrix.T + errors.hall_offset
+    mag_true = field_sensor @ errors.hall_matrix.T + errors.hall_offset + offset_change
     mag = mag_true + rig.magnetometer.noise * rng.normal(size=mag_true.shape)
     specific_force = np.einsum("nji,j->ni", rotation, -rig.gravity_world) + errors.accel_bias
     accel = specific_force + rig.imu.accel_noise * rng.normal(size=specific_force.shape)

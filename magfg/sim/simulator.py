@@ -8,7 +8,7 @@ from scipy.spatial.transform import Rotation
 from magfg.sim.epm_paths import random_epm_paths
 from magfg.io.recording import Recording
 from magfg.core.rig import load_rig
-from magfg.sim.sensor_model import draw_errors, read_sensors
+from magfg.sim.sensor_model import RigDrift, draw_errors, read_sensors
 from magfg.sim.sensor_motion import MotionSpec, random_pose, sensor_trajectory
 
 
@@ -29,6 +29,16 @@ class SimulationSpec:
     field_model: str | None = None  # the truth's EPM field model, "cylinder" or "dipole"; None: the rig's
     rotation: np.ndarray | None = None  # (3, 3) world from sensor; None: random
     position: np.ndarray | None = None  # (3,) m, world; None: random in the workspace
+    drift: RigDrift | None = None  # the rig changing during the recording; None: it does not
+
+
+def drift_attrs(drift):
+    """A ``RigDrift`` as scalar recording attributes (drift_moment_ramp, …, drift_hall_step_x/y/z in T)."""
+    attrs = {"drift_moment_ramp": drift.moment_ramp, "drift_moment_step": drift.moment_step}
+    attrs.update({f"drift_hall_step_{axis}": v for axis, v in zip("xyz", drift.hall_step)})
+    if drift.step_time is not None:
+        attrs["drift_step_time"] = drift.step_time
+    return attrs
 
 
 def simulate(spec, rig=None):
@@ -53,7 +63,8 @@ def simulate(spec, rig=None):
     epm_moment = np.full(spec.n_epms, rig.epm.moment)
     error_rng = rng if spec.rig_seed is None else np.random.default_rng([spec.rig_seed, RIG_SEED_STREAM])
     errors = draw_errors(rig.error_budget(spec.errors), spec.n_epms, error_rng)
-    readings = read_sensors(rig, rotation, position, epm_position, epm_axis, epm_moment, errors, rng)
+    drift = None if spec.drift is None else spec.drift.series(t)
+    readings = read_sensors(rig, rotation, position, epm_position, epm_axis, epm_moment, errors, rng, drift)
     attrs = {
         "source": "magfg simulate",
         "seed": spec.seed,
@@ -64,6 +75,8 @@ def simulate(spec, rig=None):
     if spec.rig_seed is not None:
         attrs["rig_seed"] = spec.rig_seed
     attrs.update({f"motion_{k}": v for k, v in asdict(spec.motion).items() if k != "kind" and v is not None})
+    if spec.drift is not None:
+        attrs.update(drift_attrs(spec.drift))
     recording = Recording(
         t=t,
         accel=readings["accel"],
