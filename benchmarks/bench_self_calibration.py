@@ -10,7 +10,10 @@ ratio to the same method's undrifted run (target for the self-calibrating smooth
 the fixes and the fraction of ok estimates; the self-calibration's final Hall offset and
 moment-scale errors against the truth (with its σ); and the smoother's cost per sample with
 and without the switch (median and p99 over every sample, and per block update), measured
-alone, after the accuracy runs.
+alone, after the accuracy runs. Observability first: from the information of every field
+and gravity reading at the truth (noise only, static sensor), the σ of each calibration
+parameter and of the position with the other unknowns known or not, over the smoother's 2 s
+window and over 30 s.
 
 Run: python benchmarks/bench_self_calibration.py [--seeds 4 --seconds 90 --step-time 30 --jobs 2]
 """
@@ -20,8 +23,11 @@ import time
 
 import numpy as np
 from joblib import Parallel, delayed
+from scipy.spatial.transform import Rotation
 
+from factors.models import calibrated_field_in_sensor, gravity_direction
 from magfg.core.rig import load_rig
+from magfg.estimators.noise import graph_noise
 from magfg.estimators.smoother import FixedLagLocalizer, SmootherSettings
 from magfg.sim.sensor_model import RigDrift
 from magfg.sim.simulator import SimulationSpec, simulate
@@ -63,6 +69,42 @@ def window_median(result, start, stop):
     return float(np.median(result["error"][inside])) if inside.any() else float("nan")
 
 
+def information(rig, recording, seconds):
+    """Fisher information (9 + m square) of [pose ξ (6), Hall offset (3), moment scales (m)] from the first
+    ``seconds`` of a static, noise-only recording, at the truth."""
+    noise = graph_noise(rig)
+    use = (recording.t < recording.t[0] + seconds) & ~recording.mag_saturated
+    R = Rotation.from_quat(recording.truth_orientation[0], scalar_first=True).as_matrix()
+    p = recording.truth_position[0]
+    m = recording.n_epms
+    _, J_pose, J_offset, J_scale = calibrated_field_in_sensor(R, p, recording.epm_position[use], recording.epm_axis[use],
+                                                              recording.epm_moment, np.ones(m), np.zeros(3), rig.field_model)
+    k = int(use.sum())
+    J = np.concatenate([J_pose, np.broadcast_to(J_offset, (k, 3, 3)), J_scale], axis=-1).reshape(3 * k, 9 + m)
+    info = J.T @ J / noise.field**2
+    _, J_up = gravity_direction(R, rig.up_world)
+    info[:6, :6] += k * (J_up.T @ J_up) / noise.gravity**2
+    return info
+
+
+def observability(rig, seeds, windows=(2.0, 30.0)):
+    """Print the σs the data alone (no prior) give the calibration parameters and the position."""
+    print(f"observability, static sensor, noise only, data alone (no prior), median over {seeds} random poses "
+          "of the worst axis or EPM: σ with the pose known | with the pose (and, for the position, the calibration) unknown")
+    for seconds in windows:
+        rows = []
+        for seed in range(seeds):
+            info = information(rig, simulate(SimulationSpec(n_epms=2, seconds=seconds, seed=100 + seed), rig), seconds)
+            calibration_known_pose = np.sqrt(np.diag(np.linalg.inv(info[6:, 6:])))
+            pose_only = np.sqrt(np.diag(np.linalg.inv(info[:6, :6])))
+            joint = np.sqrt(np.diag(np.linalg.inv(info)))
+            rows.append([calibration_known_pose[:3].max(), joint[6:9].max(), calibration_known_pose[3:].max(),
+                         joint[9:].max(), pose_only[3:].max(), joint[3:6].max()])
+        r = np.median(rows, axis=0)
+        print(f"  {seconds:4g} s: Hall offset {1e6 * r[0]:.2f} | {1e6 * r[1]:.2f} µT; moment scale {100 * r[2]:.3f} | "
+              f"{100 * r[3]:.3f} %; position {1e3 * r[4]:.4f} (plain model) | {1e3 * r[5]:.4f} mm (calibration unknown)")
+
+
 def latency(rig, specs):
     """{method: (per-sample times (s), block-update times (s))} over the recordings of ``specs``,
     one process, the methods taking turns on each recording."""
@@ -83,22 +125,9 @@ def latency(rig, specs):
     return {method: (np.array(a), np.array(b)) for method, (a, b) in times.items()}
 
 
-def main():
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--seeds", type=int, default=4)
-    parser.add_argument("--seconds", type=float, default=90.0)
-    parser.add_argument("--step-time", type=float, default=30.0)
-    parser.add_argument("--jobs", type=int, default=2)
-    parser.add_argument("--latency-recordings", type=int, default=4)
-    args = parser.parse_args()
-    rig = load_rig()
-    if args.step_time + RECOVERY >= args.seconds:
-        parser.error("--seconds must leave time after --step-time + 30 s")
-    kinds = scenarios(args.step_time)
+def accuracy(rig, args, kinds, specs):
+    """Run both smoothers on every scenario and seed; print the error windows and the final calibration."""
     jobs = [(kind, method, seed) for kind in kinds for method in METHODS for seed in range(args.seeds)]
-    specs = {(kind, seed): SimulationSpec(n_epms=2, seconds=args.seconds, seed=seed, errors="realistic",
-                                          field_model="cylinder", drift=kinds[kind]) for kind in kinds
-             for seed in range(args.seeds)}
     results = Parallel(n_jobs=args.jobs)(delayed(run)(rig, specs[kind, seed], METHODS[method])
                                          for kind, method, seed in jobs)
     results = dict(zip(jobs, results))
@@ -141,6 +170,9 @@ def main():
               f"{np.median(np.abs(offset_z)):.1f}); moment scale: RMS {100 * np.sqrt(np.mean(scale_error**2)):.2f} % "
               f"(σ median {100 * np.median(np.concatenate([s for _, s in scales])):.2f} %, |z| median "
               f"{np.median(np.abs(scale_z)):.1f})")
+
+
+def print_latency(rig, args, specs):
     latency_specs = [specs["step", seed % args.seeds] for seed in range(args.latency_recordings)]
     print(f"cost per sample ({args.latency_recordings} step recordings of {args.seconds:g} s, one process, "
           "the first fix included; target: p99 per sample <= 2 ms):")
@@ -148,6 +180,28 @@ def main():
         print(f"  {method:8s} per sample median {1e3 * np.median(per_sample):.3f} ms, "
               f"p99 {1e3 * np.percentile(per_sample, 99):.2f} ms; block update median "
               f"{1e3 * np.median(per_block):.2f} ms, p99 {1e3 * np.percentile(per_block, 99):.2f} ms")
+
+
+def main():
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--seeds", type=int, default=4)
+    parser.add_argument("--seconds", type=float, default=90.0)
+    parser.add_argument("--step-time", type=float, default=30.0)
+    parser.add_argument("--jobs", type=int, default=2)
+    parser.add_argument("--latency-recordings", type=int, default=4)
+    parser.add_argument("--latency-only", action="store_true", help="skip observability and accuracy")
+    args = parser.parse_args()
+    rig = load_rig()
+    if args.step_time + RECOVERY >= args.seconds:
+        parser.error("--seconds must leave time after --step-time + 30 s")
+    kinds = scenarios(args.step_time)
+    specs = {(kind, seed): SimulationSpec(n_epms=2, seconds=args.seconds, seed=seed, errors="realistic",
+                                          field_model="cylinder", drift=kinds[kind]) for kind in kinds
+             for seed in range(args.seeds)}
+    if not args.latency_only:
+        observability(rig, args.seeds)
+        accuracy(rig, args, kinds, specs)
+    print_latency(rig, args, specs)
 
 
 if __name__ == "__main__":

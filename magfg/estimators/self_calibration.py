@@ -11,8 +11,18 @@ random walk with the rig file's densities per √s.
 One pair per block, not one per N blocks: a pair shared by N blocks must have its
 timestamp moved forward with each block (or it leaves the window while still in use),
 and that re-orders iSAM2's tree: it measured slower per update than a pair per block
-(block updates 3.3 against 2.7 ms median, N = 5 blocks, 2-core machine), and a
+(block updates 3.3 against 2.7 ms median, N = 5 blocks, loaded 2-core machine), and a
 piecewise-constant drift is no better a model than a random walk sampled per block.
+
+What the data determine (benchmarks/bench_self_calibration.py; static sensor, noise only,
+the data alone): within one 2 s window the moment scales and the position trade off — with
+the pose unknown the scales' σ grows from 0.02 to 0.12 % and the position's from 0.01 to
+0.06 mm, the offset's from 0.8 to 3.4 µT — so the priors and the random walk are what keep
+a window well-posed; over 30 s of EPM motion they separate (0.004 %, 0.09 µT, 0.003 mm).
+Under the realistic error budget the variables also absorb rig errors they do not model:
+Hall gain and misalignment times the field look like an offset of tens of µT, EPM
+registration like a moment scale. The pose gains from it, but the state is then an
+effective calibration, off the physical offset and scales by many of its σs.
 
 The block's field factor is ``factors.gtsam_factors.calibrated_block_factor`` on (x_k, o_k, s_k).
 """
