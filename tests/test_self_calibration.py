@@ -170,6 +170,7 @@ def test_simulate_drift_options_reach_the_readings(tmp_path, rig):
     factor = (1 - 0.02 * (base.t - base.t[0]) / (base.t[-1] - base.t[0])) * np.where(base.t >= 2.0, 1.01, 1.0)
     np.testing.assert_allclose(ramped.mag, factor[:, None] * base.mag, atol=2 * lsb)  # quantization
     assert main(["simulate", str(tmp_path / "x.h5"), "--drift-time", "1"]) == 2
+    assert main(["simulate", str(tmp_path / "x.h5"), "--moment-step", "-100"]) == 2
 
 
 def test_localize_self_calibrate_reports_the_calibration(tmp_path, capsys):

@@ -76,6 +76,9 @@ def drift_from_args(args):
         if args.drift_time is not None:
             raise ValueError("--drift-time needs --moment-step or --hall-step")
         return None
+    for flag, percent in (("--moment-drift", args.moment_drift), ("--moment-step", args.moment_step)):
+        if percent is not None and percent <= -100.0:
+            raise ValueError(f"{flag} {percent:g}: a moment cannot lose 100 % or more")
     return RigDrift(moment_ramp=(args.moment_drift or 0.0) / 100.0, moment_step=(args.moment_step or 0.0) / 100.0,
                     hall_step=tuple(1e-6 * np.array(args.hall_step or (0.0, 0.0, 0.0))), step_time=args.drift_time)
 
