@@ -133,6 +133,7 @@ def calibrated_block_factor(pose_key, offset_key, scale_key, mag_sensor, epm_pos
     measured = np.asarray(mag_sensor, dtype=float).copy()
     epm = _frozen(epm_position, epm_axis, epm_moment)
     n, m = len(measured), len(epm[2])
+    offset_jacobian = np.tile(np.eye(3), (n, 1))  # constant: d(reading)/d(offset) = I for every configuration
     linearized = {}  # the last linearization point and its result: iSAM2 re-eliminating asks for it again
 
     def error(this, values, H):
@@ -145,14 +146,15 @@ def calibrated_block_factor(pose_key, offset_key, scale_key, mag_sensor, epm_pos
         if H is not None and "point" in linearized and np.array_equal(point, linearized["point"]):
             residual, jacobians = linearized["result"]
         else:
-            field, J_pose, J_offset, J_scale = calibrated_field_in_sensor(R, p, *epm, scale, offset, field_model)
+            field, J_pose, _, J_scale = calibrated_field_in_sensor(R, p, *epm, scale, offset, field_model)
             residual = (field - measured).ravel()
-            jacobians = (J_pose.reshape(3 * n, 6), np.tile(J_offset, (n, 1)), J_scale.reshape(3 * n, m))
+            jacobians = (J_pose.reshape(3 * n, 6), J_scale.reshape(3 * n, m))
             if H is not None:
                 linearized.update(point=point, result=(residual, jacobians))
         if H is not None:
-            for index, (J, columns) in enumerate(zip(jacobians, (6, 3, m))):
-                _fill_jacobian(H, J, 3 * n, columns, index)
+            _fill_jacobian(H, jacobians[0], 3 * n)
+            H[1] = offset_jacobian
+            _fill_jacobian(H, jacobians[1], 3 * n, m, index=2)
         return residual
 
     return gtsam.CustomFactor(noise, [pose_key, offset_key, scale_key], error)

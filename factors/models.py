@@ -102,8 +102,8 @@ def calibrated_field_in_sensor(R, p, epm_position, epm_axis, epm_moment, moment_
     R = np.asarray(R, dtype=float)
     fields, gradients = per_epm_fields(p, epm_position, epm_axis, epm_moment, field_model)
     scale = np.asarray(moment_scale, dtype=float)
-    field_world = np.einsum("...mi,m->...i", fields, scale)
-    gradient_world = np.einsum("...mij,m->...ij", gradients, scale)
+    field_world = scale @ fields  # Σ_j s_j B_j
+    gradient_world = np.tensordot(gradients, scale, axes=([-3], [0]))
     field_sensor, J_pose = _field_rows(R, field_world, gradient_world)
-    J_scale = np.einsum("...ji,...mj->...im", R, fields)
+    J_scale = np.swapaxes(fields @ R, -1, -2)  # column j: Rᵀ B_j
     return field_sensor + np.asarray(hall_offset, dtype=float), J_pose, np.eye(3), J_scale
