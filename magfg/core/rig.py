@@ -120,6 +120,21 @@ class RobotLimits:
 
 
 @dataclass(frozen=True)
+class SelfCalibrationParams:
+    """Priors and random-walk densities of the self-calibrating smoother (rig.toml [self_calibration])."""
+
+    moment_scale_prior: float  # relative σ of each EPM's moment scale at the start
+    hall_offset_prior: float  # T, σ per sensor axis of the Hall offset at the start
+    moment_scale_drift: float  # per √s, random walk of each moment scale
+    hall_offset_drift: float  # T/√s, random walk of the Hall offset per axis
+
+    def __post_init__(self):
+        for name, value in vars(self).items():
+            if not (isinstance(value, (int, float)) and np.isfinite(value) and value > 0):
+                raise ValueError(f"[self_calibration] {name} must be a positive number, got {value!r}")
+
+
+@dataclass(frozen=True)
 class Rig:
     workspace_side: float  # m, cube centred on the world origin
     epm: EPMSpec
@@ -132,6 +147,7 @@ class Rig:
     error_budgets: dict  # name -> ErrorBudget
     factor_graph: FactorGraphNoise
     robot: RobotLimits
+    self_calibration: SelfCalibrationParams | None  # None: the rig file has no [self_calibration]
     calibration: RigCalibration | None = None  # [calibration]: what the estimators undo (None: nominal rig)
     # [calibration] field_relative_error: the calibration's residual relative field error, per
     # axis (None without a [calibration] section: the error budget ``factor_graph.assumed_errors`` applies)
@@ -289,6 +305,7 @@ def _read_rig(text):
         robot=RobotLimits(**raw["robot"]),
         calibration=calibration,
         calibration_field_relative_error=calibration_error,
+        self_calibration=SelfCalibrationParams(**raw["self_calibration"]) if "self_calibration" in raw else None,
     )
 
 
