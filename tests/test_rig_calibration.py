@@ -188,7 +188,7 @@ def test_the_oracle_rig_and_a_calibration_for_another_epm_count(rig):
 def test_the_online_estimators_see_the_calibrated_samples(rig):
     """The smoother with the oracle rig on raw readings ends where it ends with the nominal rig on
     readings corrected by hand."""
-    from magfg.calibration.apply import corrected_recording
+    from magfg.estimators.calibrated import corrected_recording
     from magfg.estimators.online import run_online
 
     rec = simulate(SimulationSpec(seconds=3.0, errors="realistic", rig_seed=4, seed=9))

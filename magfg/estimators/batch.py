@@ -27,7 +27,7 @@ import gtsam
 import numpy as np
 
 from factors.lie import se3_retract, so3_log
-from magfg.calibration.apply import corrected_recording
+from magfg.estimators.calibrated import corrected_recording
 from magfg.core.estimate import Estimate
 from magfg.core.sample import SampleAccount
 from magfg.estimators.blocks import blocks_of, merge_blocks

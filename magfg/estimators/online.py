@@ -4,7 +4,7 @@ import sys
 
 from tqdm import tqdm
 
-from magfg.calibration.apply import corrected_moments
+from magfg.estimators.calibrated import corrected_moments
 from magfg.estimators.ekf import PaperEKF
 from magfg.estimators.quality import ContinuityGate
 from magfg.estimators.smoother import FixedLagLocalizer
