@@ -25,11 +25,16 @@ so loses about log10((r/R)³) digits far away (against 50-digit arithmetic on th
 2e-12 relative at 20 radii, 4e-11 at 100); everything else is good to a few 1e-16
 (1e-14 at 20 radii). Points inside, on or within SURFACE_MARGIN radii of a magnet raise
 ``InsideMagnetError``.
+
+Implementation: one numba kernel (compiled on first use, cached on disk) loops over the
+(point, EPM) pairs, each cel running its own cel_steps(kc); numpy only broadcasts the
+inputs before it and Python raises the errors after it.
 """
 
 import math
 from dataclasses import dataclass, field as dataclass_field
 
+import numba
 import numpy as np
 
 from factors.dipole import MU0_OVER_4PI, SingularFieldError, summed_field_world
@@ -38,20 +43,23 @@ SURFACE_MARGIN = 1e-9  # radii; closer than this to a magnet's surface (or insid
 # Bulirsch's stopping test on the arithmetic-geometric mean (AGM) of (1, kc) that cel runs:
 # once the AGM's relative gap is below this, the error of cel is about its square (1e-16).
 CEL_TOLERANCE = 1e-8
+# Kernel status codes (the kernel cannot raise with a message; Python does, from these).
+_OK, _ZERO_AXIS, _NON_FINITE = 0, 1, 2
 
 
 class InsideMagnetError(SingularFieldError):
     """The field was asked for inside, on or within SURFACE_MARGIN of a cylindrical magnet."""
 
 
-def cel_steps(kc_min):
-    """Number of Bulirsch steps that bring cel(kc, p, a, b) to double precision for all kc ≥ kc_min.
+@numba.njit(cache=True)
+def cel_steps(kc):
+    """Number of Bulirsch steps that bring cel(kc, p, a, b) to double precision at this kc.
 
-    The AGM gap shrinks faster for larger kc, so the smallest kc of a batch sets one fixed
-    count for the whole batch: 1 step at kc = 1, 4-5 in the rig's workspace, 8 at kc = 1e-9
-    (outside SURFACE_MARGIN, kc > 4e-10: kc is about half the distance to the edge ring).
+    The AGM gap shrinks faster for larger kc: 1 step at kc = 1, 4-5 in the rig's workspace,
+    8 at kc = 1e-9 (outside SURFACE_MARGIN, kc > 4e-10: kc is about half the distance to the
+    edge ring). A non-finite kc gives 1.
     """
-    em, qc, e = 1.0, kc_min, kc_min
+    em, qc, e = 1.0, kc, kc
     steps = 1
     while abs(em - qc) > em * CEL_TOLERANCE:
         em += qc
@@ -61,86 +69,141 @@ def cel_steps(kc_min):
     return steps
 
 
-def _cel_channels(kc, q):
-    """P = cel(kc, 1, 1, −1)/k², Q = cel(kc, 1, 1, 0) and G = q·cel(kc, q², 0, 1), flat kc and q.
+@numba.njit(cache=True)
+def _cel(kc, q):
+    """P = cel(kc, 1, 1, −1)/k², Q = cel(kc, 1, 1, 0) and G = q·cel(kc, q², 0, 1) at one kc and q ≥ 0.
 
-    Bulirsch's iteration (1969) on three (a, b, p) channels sharing kc, laid end to end in
-    one flat array so that each step is a few same-shape numpy operations. After the
-    analytic first step the P channel is divided by k² = 1 − kc² and the G channel's a and p
-    are multiplied by q, so neither cancels nor divides by zero (q = 0 gives π/(2 kc)).
+    Bulirsch's iteration (1969) on three (a, b, p) channels sharing kc, cel_steps(kc) steps.
+    After the analytic first step the P channel is divided by k² = 1 − kc² and the G
+    channel's a and p are multiplied by q, so neither cancels nor divides by zero (q = 0
+    gives π/(2 kc)).
     """
-    kc_min = kc.min()
-    if not np.isfinite(kc_min):
-        raise ValueError("field requested at a non-finite position")
-    n = kc.size
-    kc3 = np.concatenate([kc, kc, kc])
-    em = 1.0 + kc3
-    qc = 2.0 * np.sqrt(kc3)
+    em = 1.0 + kc
+    qc = 2.0 * math.sqrt(kc)
     e = qc * em
-    ones = np.ones(2 * n)
-    q3 = np.concatenate([ones, q])
-    q2 = q3 * q3
-    a = np.concatenate([np.zeros(n), ones])
-    b = np.concatenate([-2.0 / em[:n], 2.0 * kc, ones[:n] + 1.0])
-    p = np.concatenate([em[: 2 * n], kc + q2[2 * n :]])
-    for _ in range(cel_steps(kc_min) - 1):
-        ratio = e / p
-        a, b, p = a + q2 * b / p, 2.0 * (b + a * ratio), p + q2 * ratio
+    q2 = q * q
+    a_p, b_p, p_p = 0.0, -2.0 / em, em
+    a_q, b_q, p_q = 1.0, 2.0 * kc, em
+    a_g, b_g, p_g = 1.0, 2.0, kc + q2
+    for _ in range(cel_steps(kc) - 1):
+        ratio = e / p_p
+        a_p, b_p, p_p = a_p + b_p / p_p, 2.0 * (b_p + a_p * ratio), p_p + ratio
+        ratio = e / p_q
+        a_q, b_q, p_q = a_q + b_q / p_q, 2.0 * (b_q + a_q * ratio), p_q + ratio
+        ratio = e / p_g
+        a_g, b_g, p_g = a_g + q2 * b_g / p_g, 2.0 * (b_g + a_g * ratio), p_g + q2 * ratio
         em += qc
-        qc = 2.0 * np.sqrt(e)
+        qc = 2.0 * math.sqrt(e)
         e = qc * em
-    result = (0.5 * np.pi) * (q3 * b + a * em) / (em * (q3 * em + p))
-    return result[:n], result[n : 2 * n], result[2 * n :]
+    half_pi = 0.5 * math.pi
+    return (half_pi * (b_p + a_p * em) / (em * (em + p_p)),
+            half_pi * (b_q + a_q * em) / (em * (em + p_q)),
+            half_pi * (q * b_g + a_g * em) / (em * (q * em + p_g)))
 
 
+@numba.njit(cache=True)
+def _cel_channels(kc, q):
+    """P, Q and G of ``_cel`` over flat arrays kc and q (three flat arrays)."""
+    P, Q, G = np.empty(kc.size), np.empty(kc.size), np.empty(kc.size)
+    for i in range(kc.size):
+        P[i], Q[i], G[i] = _cel(kc[i], q[i])
+    return P, Q, G
+
+
+@numba.njit(cache=True)
 def _axial_field(rho, z, h):
-    """B_ρ/ρ, B_z, ∂_z B_ρ, ∂_z B_z, flat, at ρ and z (radii, any shape; h the half-length
-    in radii, broadcastable), in units J and J/R.
-
-    The two ends are laid end to end ([ζ_+, ζ_−]), so Σ s f is f[:n] − f[n:].
-    """
-    n = rho.size
-    zeta = np.concatenate([(z + h).ravel(), (z - h).ravel()])
-    rho = rho.ravel()
-    rho2 = np.concatenate([rho, rho])
-    zeta2 = zeta * zeta
-    d_plus = (1.0 + rho2) ** 2 + zeta2
-    d_minus = (1.0 - rho2) ** 2 + zeta2
-    root = np.sqrt(d_plus)
-    kc = np.sqrt(d_minus) / root
+    """B_ρ/ρ, B_z, ∂_z B_ρ, ∂_z B_z at one ρ ≥ 0 and z (radii; h the half-length in radii),
+    in units J and J/R, and whether cel met a non-finite kc."""
     gamma = (1.0 - rho) / (1.0 + rho)
-    abs_gamma = np.abs(gamma)
-    P, Q, G = _cel_channels(kc, np.concatenate([abs_gamma, abs_gamma]))
-    S = Q - (4.0 * rho2 / d_plus) * P
-    P_over_root3 = P / (root * d_plus)
-    Q_over_d_minus = Q / d_minus
-    signed_gamma = np.sign(gamma) * (1.0 - gamma)
+    signed_gamma = (1.0 - gamma) * (1.0 if gamma > 0.0 else (-1.0 if gamma < 0.0 else 0.0))
+    br_over_rho = bz = dz_br = dz_bz = 0.0
+    finite = True
+    for zeta, s in ((z + h, 1.0), (z - h, -1.0)):  # the two ends, Σ s f
+        zeta2 = zeta * zeta
+        d_plus = (1.0 + rho) ** 2 + zeta2
+        d_minus = (1.0 - rho) ** 2 + zeta2
+        root = math.sqrt(d_plus)
+        kc = math.sqrt(d_minus) / root
+        finite = finite and math.isfinite(kc)
+        P, Q, G = _cel(kc, abs(gamma))
+        S = Q - (4.0 * rho / d_plus) * P
+        P_over_root3 = P / (root * d_plus)
+        Q_over_d_minus = Q / d_minus
+        br_over_rho += s * P_over_root3
+        bz += s * zeta * (Q + S + signed_gamma * G) / root
+        dz_br += s * zeta * (P_over_root3 / d_plus + Q_over_d_minus / (root * d_plus))
+        dz_bz += s * ((1.0 - rho) * Q_over_d_minus + (1.0 + rho) * S / d_plus) / root
+    return ((4.0 / math.pi) * br_over_rho, bz / (math.pi * (1.0 + rho)), (4.0 / math.pi) * rho * dz_br,
+            dz_bz / math.pi, finite)
 
-    def ends(f):
-        return f[:n] - f[n:]
 
-    br_over_rho = (4.0 / np.pi) * ends(P_over_root3)
-    bz = ends(zeta * (Q + S + np.concatenate([signed_gamma, signed_gamma]) * G) / root) / (np.pi * (1.0 + rho))
-    dz_br = (4.0 / np.pi) * rho * ends(zeta * (P_over_root3 / d_plus + Q_over_d_minus / (root * d_plus)))
-    dz_bz = ends(((1.0 - rho2) * Q_over_d_minus + (1.0 + rho2) * S / d_plus) / root) / np.pi
-    return br_over_rho, bz, dz_br, dz_bz
+@numba.njit(cache=True)
+def _field_kernel(position, epm_position, epm_axis, epm_moment, radius, length):
+    """Summed field and gradient of flat (point, EPM) pairs, skipping pairs inside a magnet.
 
-
-def _inside(rho, z, h):
-    """Which (point, EPM) pairs (ρ, z in radii; h the half-length) are inside or on a magnet."""
-    return (rho <= 1.0 + SURFACE_MARGIN) & (np.abs(z) <= h + SURFACE_MARGIN)
-
-
-def _refuse_inside(rho, z, h):
-    """Raise InsideMagnetError if any point (ρ, z in radii; h the half-length) is inside or on a magnet."""
-    inside = _inside(rho, z, h)
-    if inside.any():
-        i = np.unravel_index(np.flatnonzero(inside)[0], inside.shape)
-        raise InsideMagnetError(
-            f"field requested inside or on the surface of a cylindrical magnet ({inside.sum()} point(s); "
-            f"e.g. ρ = {rho[i]:.6g} radii, z = {z[i]:.6g} radii from its centre, half-length "
-            f"{np.broadcast_to(h, z.shape)[i]:.6g} radii): the exterior field model does not apply there"
-        )
+    position (n, 3) m; epm_position, epm_axis (n, m, 3); epm_moment, radius, length (n, m).
+    Returns field (n, 3) T, gradient (n, 3, 3) T/m, inside (n,) bool (the point is inside or
+    on at least one magnet: its sums lack those magnets), the first inside pair as
+    (count of inside pairs, ρ, z, h in radii), and a status code (_OK, _ZERO_AXIS, _NON_FINITE).
+    """
+    n, m = epm_moment.shape
+    field = np.zeros((n, 3))
+    gradient = np.zeros((n, 3, 3))
+    inside = np.zeros(n, dtype=np.bool_)
+    first_inside = np.zeros(4)
+    status = _OK
+    r, axis, w, u = np.empty(3), np.empty(3), np.empty(3), np.zeros((3, 3))
+    for i in range(n):
+        u[:] = 0.0
+        trace_part = 0.0
+        for j in range(m):
+            axis_norm = math.sqrt(epm_axis[i, j, 0] ** 2 + epm_axis[i, j, 1] ** 2 + epm_axis[i, j, 2] ** 2)
+            if axis_norm == 0.0:
+                return field, gradient, inside, first_inside, _ZERO_AXIS
+            R = radius[i, j]
+            z = 0.0
+            for k in range(3):
+                r[k] = (position[i, k] - epm_position[i, j, k]) / R
+                axis[k] = epm_axis[i, j, k] / axis_norm
+                z += r[k] * axis[k]
+            rho2 = 0.0
+            for k in range(3):
+                w[k] = r[k] - z * axis[k]  # the ρ vector (radii), made ρ̂ below
+                rho2 += w[k] * w[k]
+            rho = math.sqrt(rho2)
+            h = 0.5 * length[i, j] / R
+            if rho <= 1.0 + SURFACE_MARGIN and abs(z) <= h + SURFACE_MARGIN:
+                if first_inside[0] == 0.0:
+                    first_inside[1], first_inside[2], first_inside[3] = rho, z, h
+                first_inside[0] += 1.0
+                inside[i] = True
+                continue
+            br_over_rho, bz, dz_br, dz_bz, finite = _axial_field(rho, z, h)
+            if not finite:
+                status = _NON_FINITE
+            # J = μ0 m / (π R² L) in T, and J / R for the gradient.
+            polarization = (4.0 * MU0_OVER_4PI) * epm_moment[i, j] * axis_norm / (R * R * length[i, j])
+            for k in range(3):
+                field[i, k] += polarization * (br_over_rho * w[k] + bz * axis[k])
+            # dB/dp = (J/R) [B_ρ/ρ I + (∂zBz − B_ρ/ρ) a aᵀ + (∂ρBρ − B_ρ/ρ) w wᵀ + ∂zBρ (w aᵀ + a wᵀ)],
+            # w = ρ̂, ∂ρBρ = −∂zBz − B_ρ/ρ; summed as U + Uᵀ + c I with
+            # U = a (½α a + ∂zBρ w)ᵀ + w (½β w)ᵀ, exactly symmetric.
+            scale = polarization / R
+            inv_rho = 1.0 / max(rho, 1e-300)  # w = ρ̂, or a vector no longer than 1 on the axis
+            for k in range(3):
+                w[k] *= inv_rho
+            half_alpha = 0.5 * scale * (dz_bz - br_over_rho)
+            half_beta = 0.5 * scale * (-dz_bz - 2.0 * br_over_rho)
+            along = scale * dz_br
+            for k in range(3):
+                for l in range(3):
+                    u[k, l] += axis[k] * (half_alpha * axis[l] + along * w[l]) + w[k] * half_beta * w[l]
+            trace_part += scale * br_over_rho
+        for k in range(3):
+            for l in range(3):
+                gradient[i, k, l] = u[k, l] + u[l, k]
+            gradient[i, k, k] += trace_part
+    return field, gradient, inside, first_inside, status
 
 
 def _check_geometry(radius, length):
@@ -156,7 +219,7 @@ def summed_cylinder_field_world(position, epm_position, epm_axis, epm_moment, ra
     """Total field of m cylindrical EPMs at ``position`` and its gradient, world frame.
 
     position (..., 3) m; epm_position (..., m, 3) m, each magnet's centre; epm_axis
-    (..., m, 3) unit magnetisation axes (a non-unit axis scales the moment, as for the
+    (..., m, 3) magnetisation axes (a non-unit axis scales the moment, as for the
     dipole); epm_moment (..., m) or (m,) moment magnitudes in A·m²; radius and length in m,
     scalars or per EPM (m,). Returns field (..., 3) in T and gradient dB/dp (..., 3, 3) in
     T/m, symmetric and traceless. Raises InsideMagnetError at points inside or on a magnet.
@@ -164,56 +227,49 @@ def summed_cylinder_field_world(position, epm_position, epm_axis, epm_moment, ra
     return _summed_field(position, epm_position, epm_axis, epm_moment, *_check_geometry(radius, length))
 
 
-def _magnet_coordinates(position, epm_position, epm_axis, radius):
-    """Offsets r (..., m, 3) in radii and unit axes of each point from each EPM, the axes' norms."""
-    r = np.asarray(position, dtype=float)[..., None, :] - np.asarray(epm_position, dtype=float)
-    axis = np.asarray(epm_axis, dtype=float)
-    if axis.shape != r.shape:
-        shape = np.broadcast_shapes(axis.shape, r.shape)
-        axis, r = np.broadcast_to(axis, shape), np.broadcast_to(r, shape)
-    axis_norm = np.sqrt(np.einsum("...i,...i->...", axis, axis))
-    if axis_norm.min() == 0.0:
+def _flat(array, shape):
+    """``array`` broadcast to ``shape`` as a C-contiguous float array (itself if it already is one)."""
+    if array.shape == shape and array.flags.c_contiguous:
+        return array
+    out = np.empty(shape)
+    out[...] = array
+    return out
+
+
+def _summed_field(position, epm_position, epm_axis, epm_moment, radius, length, inside="raise"):
+    """``summed_cylinder_field_world`` with radius and length already checked; ``inside`` as in
+    ``CylinderField``."""
+    position = np.asarray(position, dtype=float)
+    epm_position = np.asarray(epm_position, dtype=float)
+    epm_axis = np.asarray(epm_axis, dtype=float)
+    epm_moment = np.asarray(epm_moment, dtype=float)
+    shape = np.broadcast(position[..., None, 0], epm_position[..., 0], epm_axis[..., 0], epm_moment, radius,
+                         length).shape  # (..., m)
+    batch, m = shape[:-1], shape[-1]
+    pairs = (math.prod(batch), m)
+    flat_position = _flat(position, batch + (3,)).reshape(pairs[0], 3)
+    flat_epm_position = _flat(epm_position, shape + (3,)).reshape(pairs + (3,))
+    flat_axis = _flat(epm_axis, shape + (3,)).reshape(pairs + (3,))
+    flat_moment = _flat(epm_moment, shape).reshape(pairs)
+    field, gradient, inside_point, first_inside, status = _field_kernel(
+        flat_position, flat_epm_position, flat_axis, flat_moment,
+        _flat(radius, shape).reshape(pairs), _flat(length, shape).reshape(pairs))
+    if status == _ZERO_AXIS:
         raise ValueError("an EPM magnetisation axis is the zero vector")
-    return r / radius[..., None], axis / axis_norm[..., None], axis_norm
-
-
-def _summed_field(position, epm_position, epm_axis, epm_moment, radius, length):
-    """``summed_cylinder_field_world`` with radius and length already checked."""
-    r, axis, axis_norm = _magnet_coordinates(position, epm_position, epm_axis, radius)
-    # J = μ0 m / (π R² L) in T, and J / R for the gradient.
-    polarization = (4.0 * MU0_OVER_4PI) * np.asarray(epm_moment, dtype=float) * axis_norm / (radius * radius * length)
-    z = np.einsum("...i,...i->...", r, axis)
-    rho_vector = r - z[..., None] * axis
-    rho = np.sqrt(np.einsum("...i,...i->...", rho_vector, rho_vector))
-    h = 0.5 * length / radius
-    _refuse_inside(rho, z, h)
-    br_over_rho, bz, dz_br, dz_bz = (x.reshape(z.shape) for x in _axial_field(rho, z, h))
-    field = polarization[..., None] * (br_over_rho[..., None] * rho_vector + bz[..., None] * axis)
-    # dB/dp = (J/R) [B_ρ/ρ I + (∂zBz − B_ρ/ρ) a aᵀ + (∂ρBρ − B_ρ/ρ) w wᵀ + ∂zBρ (w aᵀ + a wᵀ)], w = ρ̂,
-    # ∂ρBρ = −∂zBz − B_ρ/ρ; written U + Uᵀ + c I with U = a (½α a + ∂zBρ w)ᵀ + w (½β w)ᵀ, exactly symmetric.
-    scale = polarization / radius
-    w = rho_vector / np.maximum(rho, 1e-300)[..., None]  # ρ̂, or a vector no longer than 1 on the axis
-    half_scale = 0.5 * scale
-    half_alpha = half_scale * (dz_bz - br_over_rho)
-    half_beta = half_scale * (-dz_bz - 2.0 * br_over_rho)
-    vectors = np.concatenate([axis, w], axis=-2)  # (..., 2m, 3)
-    partners = np.concatenate([half_alpha[..., None] * axis + (scale * dz_br)[..., None] * w,
-                               half_beta[..., None] * w], axis=-2)
-    uh = vectors.swapaxes(-1, -2) @ partners
-    gradient = uh + uh.swapaxes(-1, -2)
-    gradient.reshape(gradient.shape[:-2] + (9,))[..., ::4] += np.sum(scale * br_over_rho, axis=-1)[..., None]
-    return field.sum(axis=-2), gradient
-
-
-FAR_AWAY = 1e3  # m: where points inside a magnet are sent for the cylinder pass when the dipole stands in
-
-
-def _inside_any_magnet(position, epm_position, epm_axis, radius, length):
-    """(...,) bool: points inside or on at least one of the magnets."""
-    r, axis, _ = _magnet_coordinates(position, epm_position, epm_axis, radius)
-    z = np.einsum("...i,...i->...", r, axis)
-    rho = np.linalg.norm(r - z[..., None] * axis, axis=-1)
-    return _inside(rho, z, 0.5 * length / radius).any(axis=-1)
+    if first_inside[0] and inside == "raise":
+        count, rho, z, h = first_inside
+        raise InsideMagnetError(
+            f"field requested inside or on the surface of a cylindrical magnet ({count:.0f} point(s); "
+            f"e.g. ρ = {rho:.6g} radii, z = {z:.6g} radii from its centre, half-length "
+            f"{h:.6g} radii): the exterior field model does not apply there"
+        )
+    if status == _NON_FINITE:
+        raise ValueError("field requested at a non-finite position")
+    if first_inside[0]:
+        field[inside_point], gradient[inside_point] = summed_field_world(
+            flat_position[inside_point], flat_epm_position[inside_point], flat_axis[inside_point],
+            flat_moment[inside_point])
+    return field.reshape(batch + (3,)), gradient.reshape(batch + (3, 3))
 
 
 @dataclass(frozen=True)
@@ -240,15 +296,4 @@ class CylinderField:
         object.__setattr__(self, "_checked", _check_geometry(self.radius, self.length))
 
     def __call__(self, position, epm_position, epm_axis, epm_moment):
-        try:
-            return _summed_field(position, epm_position, epm_axis, epm_moment, *self._checked)
-        except InsideMagnetError:
-            if self.inside == "raise":
-                raise
-        position = np.asarray(position, dtype=float)
-        inside = _inside_any_magnet(position, epm_position, epm_axis, *self._checked)
-        outside_position = np.where(inside[..., None], FAR_AWAY, position)
-        field, gradient = _summed_field(outside_position, epm_position, epm_axis, epm_moment, *self._checked)
-        dipole_field, dipole_gradient = summed_field_world(position, epm_position, epm_axis, epm_moment)
-        return (np.where(inside[..., None], dipole_field, field),
-                np.where(inside[..., None, None], dipole_gradient, gradient))
+        return _summed_field(position, epm_position, epm_axis, epm_moment, *self._checked, inside=self.inside)
