@@ -321,3 +321,87 @@ def test_gtsam_factors_with_the_cylinder_match_the_models_and_numerical_derivati
     dipole_factor = field_factor(KEY, mag[0], centres[0], axes[0], moments, noise_model([3e-6] * 3))
     dipole_field, _ = field_in_sensor(R, p, centres[0], axes[0], moments)
     np.testing.assert_allclose(dipole_factor.unwhitenedError(values), dipole_field - mag[0], rtol=1e-12)
+
+
+def reference_field(position, epm_position, epm_axis, epm_moment, radius, length):
+    """The pre-numba numpy implementation of the same formulas, as the kernel's oracle: one
+    Bulirsch step count for the whole batch, everything broadcast over (..., m) pairs."""
+    r = (position[..., None, :] - epm_position) / radius[..., None]
+    axis_norm = np.linalg.norm(epm_axis, axis=-1)
+    axis = epm_axis / axis_norm[..., None]
+    r, axis = np.broadcast_arrays(r, axis)
+    J = MU0 * epm_moment * axis_norm / (np.pi * radius**2 * length)
+    z = np.sum(r * axis, axis=-1)
+    rho_vector = r - z[..., None] * axis
+    rho = np.linalg.norm(rho_vector, axis=-1)
+    h = 0.5 * length / radius
+    assert not ((rho <= 1 + SURFACE_MARGIN) & (np.abs(z) <= h + SURFACE_MARGIN)).any()
+    zeta = np.stack(np.broadcast_arrays(z + h, z - h))  # the ends, s = +1, −1
+    d_plus, d_minus = (1 + rho) ** 2 + zeta**2, (1 - rho) ** 2 + zeta**2
+    root = np.sqrt(d_plus)
+    kc = np.sqrt(d_minus) / root
+    gamma = (1 - rho) / (1 + rho)
+    q = np.broadcast_to(np.abs(gamma), kc.shape).ravel()
+    # Bulirsch's cel on flat channels P, Q, G, as many steps as the smallest kc needs
+    kcf = kc.ravel()
+    em, qc = 1 + kcf, 2 * np.sqrt(kcf)
+    e = qc * em
+    ones = np.ones_like(kcf)
+    qs, a = [ones, ones, q], [0 * ones, ones, ones]
+    b, p = [-2 / em, 2 * kcf, 2 * ones], [em, em, kcf + q**2]
+    for _ in range(cel_steps(kcf.min()) - 1):
+        for c in range(3):
+            ratio = e / p[c]
+            a[c], b[c], p[c] = a[c] + qs[c] ** 2 * b[c] / p[c], 2 * (b[c] + a[c] * ratio), p[c] + qs[c] ** 2 * ratio
+        em, qc, e = em + qc, 2 * np.sqrt(e), 2 * np.sqrt(e) * (em + qc)
+    P, Q, G = (np.pi / 2 * (qs[c] * b[c] + a[c] * em) / (em * (qs[c] * em + p[c])) for c in range(3))
+    P, Q, G = (x.reshape(kc.shape) for x in (P, Q, G))
+    S = Q - 4 * rho / d_plus * P
+    br_over_rho = 4 / np.pi * (P / (root * d_plus))
+    bz = zeta * (Q + S + np.sign(gamma) * (1 - gamma) * G) / root / (np.pi * (1 + rho))
+    dz_br = 4 / np.pi * rho * zeta * (P / d_plus + Q / d_minus) / (root * d_plus)
+    dz_bz = ((1 - rho) * Q / d_minus + (1 + rho) * S / d_plus) / root / np.pi
+    br_over_rho, bz, dz_br, dz_bz = (x[0] - x[1] for x in (br_over_rho, bz, dz_br, dz_bz))
+    field = (J[..., None] * (br_over_rho[..., None] * rho_vector + bz[..., None] * axis)).sum(axis=-2)
+    w = rho_vector / np.maximum(rho, 1e-300)[..., None]
+    aa, ww, aw = (np.einsum("...i,...j->...ij", x, y) for x, y in ((axis, axis), (w, w), (axis, w)))
+    d_rho_br = -dz_bz - br_over_rho
+    terms = (br_over_rho[..., None, None] * np.eye(3) + (dz_bz - br_over_rho)[..., None, None] * aa
+             + (d_rho_br - br_over_rho)[..., None, None] * ww + dz_br[..., None, None] * (aw + aw.swapaxes(-1, -2)))
+    return field, ((J / radius)[..., None, None] * terms).sum(axis=-3)
+
+
+@pytest.mark.parametrize("case", range(6))
+def test_kernel_matches_the_numpy_formulas_over_broadcast_shapes(rng, case):
+    """Random batch shapes, moments (m,) or per configuration, radii scalar or per EPM, and the
+    dipole standing in for points inside a magnet."""
+    m = 1 + case % 3
+    batch = [(), (4,), (2, 3), (3, 1), (5,), (2, 2)][case]
+    epm_batch = batch[1:] if case % 2 else batch  # EPM arrays broadcast against the points
+    radius = rng.uniform(0.02, 0.06, size=m) if case >= 3 else np.array(RADIUS)
+    length = rng.uniform(0.03, 0.12, size=m) if case >= 3 else np.array(LENGTH)
+    centres = 0.2 * random_axes(rng, epm_batch + (m,))
+    axes = random_axes(rng, epm_batch + (m,)) * rng.uniform(0.5, 2.0, size=epm_batch + (m, 1))
+    moments = rng.uniform(300, 1000, size=(batch + (m,)) if case % 2 == 0 else (m,))
+    points = rng.uniform(-0.15, 0.15, size=batch + (3,))
+    field, gradient = CylinderField(radius, length)(points, centres, axes, moments)
+    want_field, want_gradient = reference_field(points, centres, axes, moments, radius, length)
+    assert field.shape == want_field.shape and gradient.shape == want_gradient.shape
+    for ours, theirs in ((field, want_field), (gradient, want_gradient)):
+        scale = np.linalg.norm(theirs.reshape(batch + (-1,)), axis=-1)[..., None]
+        assert np.all(np.abs(ours - theirs).reshape(batch + (-1,)) <= 1e-13 * scale)
+    assert np.array_equal(gradient, gradient.swapaxes(-1, -2))
+    # the first point moved inside the first magnet: with inside="dipole" it alone gets the dipole
+    points_inside = points.copy()
+    flat_centre = np.broadcast_to(centres, batch + (m, 3)).reshape(-1, m, 3)
+    depth = 0.3 * min(np.broadcast_to(radius, (m,))[0], 0.5 * np.broadcast_to(length, (m,))[0])
+    points_inside.reshape(-1, 3)[0] = flat_centre[0, 0] + depth * random_axes(rng, ())
+    with pytest.raises(InsideMagnetError):
+        CylinderField(radius, length)(points_inside, centres, axes, moments)
+    stand_in, stand_in_gradient = CylinderField(radius, length, inside="dipole")(points_inside, centres, axes, moments)
+    dipole, dipole_gradient = summed_field_world(points_inside, centres, axes, moments)
+    np.testing.assert_allclose(stand_in.reshape(-1, 3)[0], dipole.reshape(-1, 3)[0], rtol=1e-14)
+    np.testing.assert_allclose(stand_in_gradient.reshape(-1, 3, 3)[0], dipole_gradient.reshape(-1, 3, 3)[0],
+                               rtol=1e-14, atol=1e-14 * np.abs(dipole_gradient).max())
+    np.testing.assert_array_equal(stand_in.reshape(-1, 3)[1:], field.reshape(-1, 3)[1:])
+    np.testing.assert_array_equal(stand_in_gradient.reshape(-1, 3, 3)[1:], gradient.reshape(-1, 3, 3)[1:])
