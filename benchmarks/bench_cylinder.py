@@ -1,24 +1,51 @@
 """Cost of the exact cylinder field model against the point dipole.
 
-Prints (1) the time of one linearization of the stacked block factor (n = 20 EPM
-configurations, m = 2 EPMs), with and without the norm rows, for the dipole and the
-cylinder, and their ratio (target: cylinder ≤ 3× dipole); (2) field + gradient
-evaluations per second of both models for 1, 20 and 10,000 field points (m = 2, one core).
-Each figure is the best of several repeats, interleaved so that both models see the same
-machine load. Run: python benchmarks/bench_cylinder.py
+Prints (1) the cylinder kernel's first call in a fresh interpreter, cold (compiling into an
+empty numba cache) and warm (loading that cache), import included; (2) the time of one
+field + gradient call for n = 20 points, m = 2 EPMs, both models; (3) the time of one
+linearization of the stacked block factor (n = 20 EPM configurations, m = 2 EPMs), with and
+without the norm rows, for the dipole and the cylinder, and their ratio (target: cylinder
+≤ 3× dipole); (4) field + gradient evaluations per second of both models for 1, 20 and
+10,000 field points (m = 2, one core); (5) the fixed-lag smoother's per-sample latency with
+the rig's (cylinder) field model (target: p99 ≤ 2 ms), from bench_estimators.
+Each timing figure is the best of several repeats, interleaved so that both models see the
+same machine load. Run: python benchmarks/bench_cylinder.py [--latency-poses 3]
 """
 
+import argparse
+import os
+import subprocess
+import sys
+import tempfile
 import timeit
 
 import gtsam
 import numpy as np
 from scipy.spatial.transform import Rotation
 
+from bench_estimators import measure_latency  # a sibling script: benchmarks/ is on sys.path when run
 from factors import make_field_model
 from factors.gtsam_factors import noise_model, stacked_block_factor, stacked_block_rows
 from magfg.core.rig import load_rig
 
 REPEATS = 9
+# A fresh interpreter's import and first call of the cylinder model; prints its seconds.
+FIRST_CALL = """
+import time
+start = time.perf_counter()
+import numpy as np
+from factors import CylinderField
+CylinderField(0.05, 0.1)(np.zeros(3), np.array([[0.25, 0, 0]]), np.array([[0.0, 0, 1]]), np.array([970.0]))
+print(time.perf_counter() - start)
+"""
+
+
+def first_call_seconds():
+    """(cold, warm) seconds of FIRST_CALL: into an empty numba cache, then from that cache."""
+    with tempfile.TemporaryDirectory() as cache:
+        env = dict(os.environ, NUMBA_CACHE_DIR=cache)
+        return tuple(float(subprocess.run([sys.executable, "-c", FIRST_CALL], env=env, check=True,
+                                          capture_output=True, text=True).stdout) for _ in range(2))
 
 
 def scene(rig, n, rng):
@@ -69,10 +96,21 @@ def evaluation_rates(models, rig, rng):
 
 
 def main():
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--latency-poses", type=int, default=3, help="60-s recordings for the smoother's latency")
+    args = parser.parse_args()
     rig = load_rig()
     rng = np.random.default_rng(0)
     models = {"dipole": make_field_model("dipole"),
               "cylinder": make_field_model("cylinder", 0.5 * rig.epm.diameter, rig.epm.length)}
+    cold, warm = first_call_seconds()
+    print(f"cylinder model, import + first call in a fresh interpreter: cold (compiling) {cold:.2f} s, "
+          f"warm (numba cache) {warm:.2f} s")
+    points, epm_position, epm_axis, moment = scene(rig, 20, rng)
+    per_call = best_seconds({name: (lambda model=model: model(points, epm_position, epm_axis, moment))
+                             for name, model in models.items()}, number=500)
+    print(f"one field + gradient call, n = 20 points, m = 2 EPMs: dipole {per_call['dipole'] * 1e6:.1f} us, "
+          f"cylinder {per_call['cylinder'] * 1e6:.1f} us")
     seconds = linearization_seconds(models, rig, rng)
     print("stacked block factor, one linearization (n = 20 configurations, m = 2 EPMs):")
     for with_norm in (False, True):
@@ -85,6 +123,7 @@ def main():
     for batch in (1, 20, 10_000):
         print(f"  {batch:>6} points: dipole {rates[('dipole', batch)]:12.0f}/s, "
               f"cylinder {rates[('cylinder', batch)]:12.0f}/s")
+    measure_latency(rig, poses=args.latency_poses, seconds=60.0)
 
 
 if __name__ == "__main__":
