@@ -216,7 +216,7 @@ def test_batched_over_poses_configurations_and_epms(rng):
     for i in range(poses):
         for k in range(n):
             single, single_gradient = CYLINDER(points[i], centres[k], axes[k], moments)
-            # equal to rounding (the batch may run more Bulirsch steps than one point needs)
+            # equal to rounding
             np.testing.assert_allclose(field[i, k], single, atol=1e-13 * np.abs(single).max())
             np.testing.assert_allclose(gradient[i, k], single_gradient, atol=1e-13 * np.abs(single_gradient).max())
 
