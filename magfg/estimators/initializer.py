@@ -12,8 +12,17 @@
    and the marginal covariance decide: a unique, well-fitting, well-determined pose is a
    fix; otherwise the result says why not (unobservable, ambiguous, poor fit) and the
    caller keeps collecting data.
+
+The search is anytime (``Search``): its work is cut into pieces, each charged in work units
+before it runs (one unit ≈ one EPM field evaluation at one point in the vectorized candidate
+scoring; the other pieces are charged with the ``*_UNITS`` weights below, calibrated in
+``benchmarks/bench_reinit.py``), so a real-time caller spends at most a budget per block and
+resumes the same attempt at the next block. An attempt with a seed pose (the last good one)
+polishes the seed first and falls back to the global search only if that gives no fix.
+``solve`` is one attempt on an unbounded budget.
 """
 
+import math
 from dataclasses import dataclass
 
 import gtsam
@@ -34,6 +43,13 @@ CANDIDATE_MARGIN = 0.02  # m searched beyond each workspace face
 MIN_CONFIGURATIONS = 3
 MAX_REFINE_EVALUATIONS = 100  # residual evaluations of one candidate's position refinement
 MIN_CONFIGURATION_SPREAD = 1e-4  # m or rad: configurations closer than this count as one
+MAX_POLISH_ITERATIONS = 50  # GTSAM LM iterations of one pose's polish
+SCORE_CHUNK = 32  # candidate positions scored per piece
+REFINE_EVALUATIONS_PER_PIECE = 10  # residual evaluations of one refinement piece
+# Work units per (configuration × EPM) of one piece of each kind (benchmarks/bench_reinit.py):
+SCORE_UNITS = 1.0  # per candidate scored
+REFINE_UNITS = 3.0  # per residual evaluation (with its Jacobian) of the position refinement
+POLISH_UNITS = 12.0  # per GTSAM LM iteration, and per marginal covariance
 
 
 @dataclass(frozen=True)
@@ -51,6 +67,10 @@ class InitializerSettings:
     max_reduced_chi2: float = MAX_REDUCED_CHI2
     max_position_sigma: float = 5e-3  # m, largest marginal position standard deviation of a fix
     max_rotation_sigma: float = np.radians(3.0)  # rad
+    # Real time: a real-time caller spends on the search at most this fraction of each block's
+    # duration, at unit_seconds of compute per work unit (one core, benchmarks/bench_reinit.py).
+    budget_fraction: float = 0.8
+    unit_seconds: float = 2e-6  # s
 
 
 @dataclass
@@ -82,33 +102,40 @@ class GlobalInitializer:
         self.rig = rig
         self.epm_moment = np.asarray(epm_moment, dtype=float)
         self.settings = settings or InitializerSettings()
+        if not (0 < self.settings.budget_fraction and self.settings.unit_seconds > 0):
+            raise ValueError(f"the search budget needs budget_fraction > 0 and unit_seconds > 0, got "
+                             f"{self.settings.budget_fraction} and {self.settings.unit_seconds}")
         self.noise = graph_noise(rig)
         self.field_model = rig.field_model
         half = rig.workspace_side / 2.0 + CANDIDATE_MARGIN
         sampler = qmc.Halton(d=3, seed=seed)
         self.candidates = qmc.scale(sampler.random(self.settings.candidates), [-half] * 3, [half] * 3)
 
+    def block_budget(self, seconds):
+        """Work units a real-time caller may spend per block of ``seconds`` of data."""
+        return int(self.settings.budget_fraction * seconds / self.settings.unit_seconds)
+
     def solve(self, blocks):
         """Try to fix the pose from ``blocks`` (``magfg.estimators.blocks.Block``), assumed static."""
-        window = merge_blocks(blocks)
-        mag, epm_position, epm_axis, up = window.mag, window.epm_position, window.epm_axis, window.up_sensor
-        k = len(mag)
+        return self.search(blocks).advance(math.inf)
+
+    def search(self, blocks, seed=None):
+        """A resumable attempt (``Search``) on ``blocks``; ``seed`` (gtsam.Pose3, world from sensor)
+        is tried first."""
+        return Search(self, blocks, seed)
+
+    def _window_reason(self, window):
+        """Why the window cannot give a fix, or None."""
+        k = len(window.mag)
         if k < MIN_CONFIGURATIONS:
-            return InitResult(False, f"waiting: {k} usable EPM configuration(s), the position search needs "
-                                     f"{MIN_CONFIGURATIONS}", configurations=k)
-        spread = max(np.ptp(epm_position, axis=0).max(), np.ptp(epm_axis, axis=0).max())
+            return f"waiting: {k} usable EPM configuration(s), the position search needs {MIN_CONFIGURATIONS}"
+        spread = max(np.ptp(window.epm_position, axis=0).max(), np.ptp(window.epm_axis, axis=0).max())
         if spread < MIN_CONFIGURATION_SPREAD:
-            return InitResult(False, "unobservable: the EPM configuration does not change over the window, "
-                                     "so rotation about gravity cannot be resolved", configurations=k)
-        if up is None:
-            return InitResult(False, "unobservable: no usable accelerometer reading in the window", configurations=k)
-        positions = self._refined_positions(mag, epm_position, epm_axis)
-        graph = gtsam.NonlinearFactorGraph()
-        for factor in block_factors(POSE_KEY, window, self.epm_moment, self.noise, self.rig.up_world,
-                                    field_model=self.field_model):
-            graph.add(factor)
-        solutions = [self._polish(graph, self._orientation(p, mag, epm_position, epm_axis, up), p) for p in positions]
-        return self._decide(graph, solutions, k)
+            return "unobservable: the EPM configuration does not change over the window, so rotation about " \
+                   "gravity cannot be resolved"
+        if window.up_sensor is None:
+            return "unobservable: no usable accelerometer reading in the window"
+        return None
 
     def _norm_costs(self, points, measured_norm, epm_position, epm_axis):
         """Σ_i (|B_i(p)| − |y_i|)² for candidate points (C, 3), chunked to bound memory."""
@@ -121,28 +148,26 @@ class GlobalInitializer:
             costs.append(np.sum(residual**2, axis=-1))
         return np.concatenate(costs)
 
-    def _refined_positions(self, mag, epm_position, epm_axis):
-        measured_norm = np.linalg.norm(mag, axis=-1)
-        order = np.argsort(self._norm_costs(self.candidates, measured_norm, epm_position, epm_axis))
+    def _separated(self, costs):
+        """The best ``refine`` candidates at least ``separation`` apart."""
         chosen = []
-        for i in order:
+        for i in np.argsort(costs):
             p = self.candidates[i]
             if all(np.linalg.norm(p - q) >= self.settings.separation for q in chosen):
                 chosen.append(p)
             if len(chosen) == self.settings.refine:
                 break
+        return chosen
+
+    def _norm_residual(self, window, measured_norm):
+        """(residual, jacobian) of the field norms in σ, functions of the position alone."""
         identity = np.eye(3)
 
-        def residual(p):
-            return (field_norm(identity, p, epm_position, epm_axis, self.epm_moment, self.field_model)[0] - measured_norm) / self.noise.field
+        def evaluate(p):
+            return field_norm(identity, p, window.epm_position, window.epm_axis, self.epm_moment, self.field_model)
 
-        def jacobian(p):
-            return field_norm(identity, p, epm_position, epm_axis, self.epm_moment, self.field_model)[1][:, 0, 3:] / self.noise.field
-
-        # From a good candidate LM converges in a few steps; the cap stops it chasing a field no
-        # position explains (e.g. all zero: the optimum is at infinity) for hundreds of evaluations.
-        return [least_squares(residual, p0, jac=jacobian, method="lm", max_nfev=MAX_REFINE_EVALUATIONS).x
-                for p0 in chosen]
+        return (lambda p: (evaluate(p)[0] - measured_norm) / self.noise.field,
+                lambda p: evaluate(p)[1][:, 0, 3:] / self.noise.field)
 
     def _orientation(self, position, mag, epm_position, epm_axis, up):
         field_world, _ = self.field_model(position, epm_position, epm_axis, self.epm_moment)
@@ -152,14 +177,6 @@ class GlobalInitializer:
         gravity_weight = k * (self.noise.field / self.noise.gravity) ** 2 / power
         weights = np.concatenate([np.ones(k), [gravity_weight]])
         return _wahba(np.vstack([mag, up]), np.vstack([field_world, self.rig.up_world]), weights)
-
-    def _polish(self, graph, rotation, position):
-        values = gtsam.Values()
-        values.insert(POSE_KEY, gtsam.Pose3(gtsam.Rot3(rotation), position))
-        params = gtsam.LevenbergMarquardtParams()
-        params.setMaxIterations(50)
-        result = gtsam.LevenbergMarquardtOptimizer(graph, values, params).optimize()
-        return result, 2.0 * graph.error(result)
 
     def _decide(self, graph, solutions, k):
         solutions.sort(key=lambda s: s[1])
@@ -196,3 +213,108 @@ class GlobalInitializer:
         else:
             result.ok, result.reason = True, "fix"
         return result
+
+
+class Search:
+    """One anytime initialization attempt on a fixed window of blocks.
+
+    ``advance(budget)`` runs pieces of the attempt while their work units fit ``budget`` and
+    returns the ``InitResult`` once the attempt is decided, else None (call again later: the
+    attempt resumes where it stopped). A piece larger than a whole budget still runs when it is
+    the first of its call (the search never stalls) and is counted in ``overruns``.
+    ``units`` is the total spent so far.
+    """
+
+    def __init__(self, initializer, blocks, seed=None):
+        self.initializer = initializer
+        self.window = merge_blocks(blocks)
+        self.units = 0.0
+        self.overruns = 0
+        self.result = None
+        self._steps = self._attempt(seed)
+        self._next_cost = next(self._steps, None)
+
+    def advance(self, budget):
+        spent = 0.0
+        while self.result is None:
+            cost = self._next_cost
+            if spent + cost > budget:
+                if spent > 0:
+                    return None
+                self.overruns += 1
+            spent += cost
+            self.units += cost
+            try:
+                self._next_cost = self._steps.send(None)
+            except StopIteration as done:
+                self.result = done.value
+        return self.result
+
+    def _attempt(self, seed):
+        """Generator: yields each piece's cost in work units before running it; returns the InitResult."""
+        ini, window = self.initializer, self.window
+        k = len(window.mag)
+        size = k * len(ini.epm_moment)  # field evaluations at one point
+        yield size
+        reason = ini._window_reason(window)
+        if reason is not None:
+            return InitResult(False, reason, configurations=k)
+        graph = gtsam.NonlinearFactorGraph()
+        for factor in block_factors(POSE_KEY, window, ini.epm_moment, ini.noise, ini.rig.up_world,
+                                    field_model=ini.field_model):
+            graph.add(factor)
+        if seed is not None:
+            seeded = yield from self._polish(graph, seed, size)
+            yield POLISH_UNITS * size
+            result = ini._decide(graph, [seeded], k)
+            if result.ok:
+                return result
+        measured_norm = np.linalg.norm(window.mag, axis=-1)
+        costs = []
+        for start in range(0, len(ini.candidates), SCORE_CHUNK):
+            points = ini.candidates[start:start + SCORE_CHUNK]
+            yield SCORE_UNITS * len(points) * size
+            costs.append(ini._norm_costs(points, measured_norm, window.epm_position, window.epm_axis))
+        residual, jacobian = ini._norm_residual(window, measured_norm)
+        solutions = []
+        for p in ini._separated(np.concatenate(costs)):
+            p = yield from self._refine(residual, jacobian, p, size)
+            yield size
+            rotation = ini._orientation(p, window.mag, window.epm_position, window.epm_axis, window.up_sensor)
+            solutions.append((yield from self._polish(graph, gtsam.Pose3(gtsam.Rot3(rotation), p), size)))
+        yield POLISH_UNITS * size
+        return ini._decide(graph, solutions, k)
+
+    @staticmethod
+    def _refine(residual, jacobian, p, size):
+        """Generator: LM on the field-norm cost from ``p`` in pieces of a few evaluations, at most
+        ``MAX_REFINE_EVALUATIONS`` in all (from a good candidate it converges in a few; the cap
+        stops it chasing a field no position explains, e.g. all zero: the optimum is at infinity)."""
+        evaluations = 0
+        while evaluations < MAX_REFINE_EVALUATIONS:
+            step = min(REFINE_EVALUATIONS_PER_PIECE, MAX_REFINE_EVALUATIONS - evaluations)
+            yield REFINE_UNITS * step * size
+            fit = least_squares(residual, p, jac=jacobian, method="lm", max_nfev=step)
+            p, evaluations = fit.x, evaluations + step
+            if fit.status != 0:  # converged (0: evaluation cap reached)
+                break
+        return p
+
+    @staticmethod
+    def _polish(graph, pose, size):
+        """Generator: GTSAM's LM on the window from ``pose``, one iteration per piece; returns
+        (values, χ²)."""
+        values = gtsam.Values()
+        values.insert(POSE_KEY, pose)
+        params = gtsam.LevenbergMarquardtParams()
+        optimizer = gtsam.LevenbergMarquardtOptimizer(graph, values, params)
+        error = optimizer.error()
+        for _ in range(MAX_POLISH_ITERATIONS):
+            yield POLISH_UNITS * size
+            optimizer.iterate()
+            new_error = optimizer.error()
+            converged = gtsam.checkConvergence(params, error, new_error)
+            error = new_error
+            if converged:
+                break
+        return optimizer.values(), 2.0 * error

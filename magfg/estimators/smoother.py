@@ -6,10 +6,12 @@ motion model whose noise is given per second (default: the paper's Qn). Samples 
 pushed one at a time; when a block completes, the smoother is updated and the estimate
 of the newest key with its marginal covariance is returned — the real-time answer.
 
-No prior pose is needed: until the first fix, blocks are collected and handed to the
-``GlobalInitializer`` after each block. If tracking is lost (the newest blocks fit far
-worse than the noise model allows, e.g. after a large unmodelled motion), the smoother
-restarts the search with the most recent blocks.
+No prior pose is needed: until the first fix, blocks are collected and the
+``GlobalInitializer``'s anytime search advances by at most its budget per block (a fraction of
+the block's duration in compute, ``InitializerSettings.budget_fraction``), so the search never
+makes the smoother fall behind the data. If tracking is lost (the newest blocks fit far worse
+than the noise model allows, e.g. after a large unmodelled motion), the smoother restarts the
+search with the most recent blocks, trying the last good pose first.
 
 Every estimate is judged before it is returned (``magfg.estimators.quality``): its own
 block's χ² at the estimate, and the marginal information (inverse covariance) of the key, whose
@@ -89,6 +91,11 @@ class FixedLagLocalizer:
         self.last_init = None  # the latest InitResult
         self.fixes = 0  # number of (re)initializations
         self._pending = []  # blocks waiting for a fix
+        self._attempt = None  # the initializer's running ``Search``
+        self._seed = None  # the last good pose, tried first when the track is lost
+        self._budget = self.initializer.block_budget(self.block / rig.rate)  # work units per block
+        # The search's spending: blocks it ran on, work units in all and on its costliest block.
+        self.search_blocks, self.search_units, self.search_max_units = 0, 0.0, 0.0
         self._reset_graph()
 
     def _reset_graph(self):
@@ -131,11 +138,23 @@ class FixedLagLocalizer:
         return self._track(block)
 
     def _search(self, block):
+        """Advance the (re)initialization on its per-block budget: an attempt runs on the window of
+        pending blocks at its start, seeded with the last good pose, and resumes at the next block
+        until it decides; a fix starts the graph with every block pending by then."""
         self._pending.append(block)
         horizon = block.t - self.settings.init_window
         self._pending = [b for b in self._pending if b.t > horizon]
-        result = self.initializer.solve(self._pending)
-        self.last_init = result
+        if self._attempt is None:
+            self._attempt = self.initializer.search(self._pending, seed=self._seed)
+        used = self._attempt.units
+        result = self._attempt.advance(self._budget)
+        spent = self._attempt.units - used
+        self.search_blocks += 1
+        self.search_units += spent
+        self.search_max_units = max(self.search_max_units, spent)
+        if result is None:
+            return None
+        self.last_init, self._attempt = result, None
         if not result.ok:
             return None
         pose = gtsam.Pose3(gtsam.Rot3(result.rotation), result.position)
@@ -154,6 +173,7 @@ class FixedLagLocalizer:
             self._bad_blocks = 0
         if self._bad_blocks >= self.settings.lost_after:
             self.status = "lost"
+            self._seed = self._last_pose
             self._reset_graph()
             return None
         return estimate
