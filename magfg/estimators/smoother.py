@@ -93,7 +93,7 @@ class FixedLagLocalizer:
         self._pending = []  # blocks waiting for a fix
         self._attempt = None  # the initializer's running ``Search``
         self._seed = None  # the last good pose, tried first when the track is lost
-        self._budget = self.initializer.block_budget(self.block / rig.rate)  # work units per block
+        self.search_budget = self.initializer.block_budget(self.block / rig.rate)  # work units per block
         # The search's spending: blocks it ran on, work units in all and on its costliest block.
         self.search_blocks, self.search_units, self.search_max_units = 0, 0.0, 0.0
         self._reset_graph()
@@ -147,7 +147,7 @@ class FixedLagLocalizer:
         if self._attempt is None:
             self._attempt = self.initializer.search(self._pending, seed=self._seed)
         used = self._attempt.units
-        result = self._attempt.advance(self._budget)
+        result = self._attempt.advance(self.search_budget)
         spent = self._attempt.units - used
         self.search_blocks += 1
         self.search_units += spent
@@ -171,9 +171,9 @@ class FixedLagLocalizer:
             self._bad_blocks += 1
         else:
             self._bad_blocks = 0
+            self._seed = self._last_pose  # the last good pose: a re-initialization tries it first
         if self._bad_blocks >= self.settings.lost_after:
             self.status = "lost"
-            self._seed = self._last_pose
             self._reset_graph()
             return None
         return estimate
