@@ -642,3 +642,51 @@ def test_motion_options_need_an_emulated_move(capsys):
     ]:
         assert run_command(*argv) == 2, argv
         assert words in capsys.readouterr().err, argv
+
+
+def test_speed_is_distance_over_time_between_ok_estimates_a_baseline_apart():
+    from magfg.core.estimate import Estimate
+    from magfg.live.view import speed
+
+    def at(t, x, quality="ok"):
+        return Estimate(t=t, rotation=np.eye(3), position=np.array([x, 0.0, 0.0]), quality=quality)
+
+    moving = [at(0.4 * i, 0.01 * 0.4 * i) for i in range(8)]  # 10 mm/s along x
+    assert speed(moving) == pytest.approx(0.01)
+    assert speed(moving, baseline=0.4) == pytest.approx(0.01)
+    # A rejected estimate far away is not a move; one ok estimate is no speed yet.
+    assert speed(moving + [at(3.2, 0.5, quality="poor_fit")]) == pytest.approx(0.01)
+    assert speed(moving[:1]) is None and speed([]) is None
+
+
+def test_moving_emulated_run_feeds_the_gyro_to_the_estimator_and_shows_speed(rig):
+    """The emulated LSM6DS3's gyro readings reach the estimator's samples (the truth's body rate plus
+    the turn-on bias, within noise and LSB), and the status line shows a speed."""
+    from magfg.sim.sensor_motion import MotionSpec
+
+    motion = MotionSpec("move", speed=0.002, turn=np.radians(4.0))
+    emulated = draw_emulated_rig(rig, n_epms=2, seconds=4.0, seed=6, fault_rate=0.0, motion=motion)
+    pushed = []
+
+    class Recorder:
+        def __init__(self, estimator):
+            self.estimator = estimator
+
+        def push(self, sample):
+            pushed.append(sample)
+            return self.estimator.push(sample)
+
+        def __getattr__(self, name):
+            return getattr(self.estimator, name)
+
+    stream, clock = io.StringIO(), SimClock(T0)
+    view = LiveView(stream=stream, clock=clock)
+    result = run_pipeline(EmulatedSensors(emulated, rig.rate), simulated_source(emulated),
+                          Recorder(FixedLagLocalizer(rig, emulated.epm_moment)), seconds=4.0, clock=clock, view=view)
+    assert result.reader_error is None and len(pushed) > 100
+    gyro = np.array([s.gyro for s in pushed])
+    truth = emulated.sensor(np.array([s.t for s in pushed])).angular_rate + emulated.gyro_bias
+    assert np.abs(truth).max() > np.radians(2.0)  # it turns
+    tolerance = 6 * emulated.gyro_noise + np.radians(0.1)  # noise, LSB and the reading's time offset
+    assert np.abs(gyro - truth).max() < tolerance
+    assert "mm/s" in stream.getvalue()

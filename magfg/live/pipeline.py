@@ -27,7 +27,7 @@ from magfg.live.reader import ReaderProcess, ReaderReport
 from magfg.live.readings import EPM, IMU, MAGNETOMETER, Delivery
 from magfg.live.sim_reader import SimulatedReader
 from magfg.live.stopping import StopRequests
-from magfg.live.view import LiveView, ViewState
+from magfg.live.view import LiveView, ViewState, speed
 
 POLL_S = 0.002  # s, longest wait for a reading before the EPM source and pairer are polled again
 WARNING_INTERVAL_S = 1.0
@@ -226,7 +226,8 @@ class _Consumer:
         self.view.update(ViewState(t=self.now(), status=self.stage.status,
                                    estimate=self.estimates[-1] if self.estimates else None,
                                    samples=self.stage.pushed, dropped=dropped, overflowed=self.overflowed,
-                                   qualities=quality_counts(self.estimates), out_of_line=self.out_of_line), force=force)
+                                   qualities=quality_counts(self.estimates), out_of_line=self.out_of_line,
+                                   speed=speed(self.estimates)), force=force)
 
 
 def _ignore(_):

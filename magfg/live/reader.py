@@ -178,7 +178,7 @@ class _Replay:
             while (delay := t - self.clock()) > 0:
                 if self._wait(stop, delay):
                     return
-            gyro = np.zeros(3) if s.gyro is None else s.gyro[i]
+            gyro = None if s.gyro is None else s.gyro[i]  # a recording without a gyroscope replays none
             yield IMU, ImuReading(float(t), s.accel[i], gyro, bool(s.accel_saturated[i]))
             yield MAGNETOMETER, MagReading(float(t), s.mag[i], bool(s.mag_saturated[i]))
 

@@ -24,11 +24,12 @@ class MagReading:
 
 @dataclass(frozen=True)
 class ImuReading:
-    """One LSM6DS3 reading: accel_mps2 (3,) m/s² specific force and gyro_radps (3,) rad/s, sensor frame."""
+    """One LSM6DS3 reading: accel_mps2 (3,) m/s² specific force and gyro_radps (3,) rad/s, sensor frame
+    (None: a replayed recording without a gyroscope)."""
 
     t: float  # s
     accel_mps2: np.ndarray
-    gyro_radps: np.ndarray
+    gyro_radps: np.ndarray | None
     accel_saturated: bool
 
 

@@ -20,7 +20,7 @@ def session_recording(samples, epm_moment, gravity, truth=None, attrs=None):
         epm_axis=np.array([s.epm_axis for s in samples]),
         epm_moment=np.asarray(epm_moment, dtype=float),
         gravity=np.asarray(gravity, dtype=float),
-        gyro=np.array([s.gyro for s in samples]),
+        gyro=None if any(s.gyro is None for s in samples) else np.array([s.gyro for s in samples]),
         mag_saturated=np.array([s.mag_saturated for s in samples]),
         accel_saturated=np.array([s.accel_saturated for s in samples]),
         attrs=dict(attrs or {}),

@@ -2,7 +2,8 @@
 
 It shows run time, estimator status, the latest pose (position mm, world frame; quaternion
 w, x, y, z world from sensor), its uncertainty (σ position mm and σ rotation deg: the
-largest standard deviation over directions, from the estimate's covariance), the rate of
+largest standard deviation over directions, from the estimate's covariance), the sensor's
+speed (mm/s, from the latest ``ok`` estimates, ``speed``), the rate of
 samples reaching the estimator, the readings dropped so far, the estimates that are not
 ``ok`` by quality, and the EPM poses dropped as out of line with the clock. Warnings
 (solver falling behind, malformed EPM lines, a pose stamped far from the clock) are printed
@@ -18,6 +19,7 @@ import numpy as np
 
 TTY_INTERVAL_S = 0.2
 LINE_INTERVAL_S = 1.0
+SPEED_BASELINE_S = 1.0  # s between the ok estimates the speed is measured over (at least)
 
 
 @dataclass
@@ -32,6 +34,25 @@ class ViewState:
     overflowed: int  # of which: queue overflows
     qualities: dict = field(default_factory=dict)  # quality -> estimates so far (core.estimate.quality_counts)
     out_of_line: int = 0  # EPM poses dropped as stamped far out of line with the clock
+    speed: float | None = None  # m/s, world frame (``speed``); None before two ok estimates
+
+
+def speed(estimates, baseline=SPEED_BASELINE_S):
+    """m/s: distance over time from the latest ``ok`` estimate back to the latest ok one at least
+    ``baseline`` s before it (or the earliest ok one); None with fewer than two ok estimates."""
+    ok = (e for e in reversed(estimates) if e.quality == "ok")
+    newest = next(ok, None)
+    if newest is None:
+        return None
+    older = None
+    for e in ok:
+        if e.t < newest.t:
+            older = e
+        if newest.t - e.t >= baseline:
+            break
+    if older is None:
+        return None
+    return float(np.linalg.norm(np.asarray(newest.position) - older.position) / (newest.t - older.t))
 
 
 def sigmas(covariance):
@@ -54,6 +75,8 @@ def format_state(state, rate):
         if e.covariance is not None:
             s_rot, s_pos = sigmas(e.covariance)
             parts.append(f"σp {1e3 * s_pos:.3f} mm σθ {np.degrees(s_rot):.3f}°")
+    if state.speed is not None:
+        parts.append(f"v {1e3 * state.speed:.1f} mm/s")
     parts.append(f"{rate:.1f} Hz")
     parts.append(f"dropped {state.dropped}" + (f" ({state.overflowed} queue overflow)" if state.overflowed else ""))
     not_ok = [f"{n} {q}" for q, n in state.qualities.items() if n and q != "ok"]
