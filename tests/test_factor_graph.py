@@ -81,7 +81,8 @@ def test_smoother_fixes_within_a_second_and_tracks(rig, seed):
 def test_smoother_survives_keys_leaving_a_short_window_with_one_sample_blocks(rig):
     recording = simulate(SimulationSpec(seconds=6, seed=5))
     smoother, estimates = run_smoother(rig, recording, block=1, lag=0.3)
-    assert len(estimates) > 0.9 * recording.n_samples
+    # A 20 ms block gives the real-time search a 20 ms budget: the first fix takes ~2 s of data.
+    assert len(estimates) > 0.6 * recording.n_samples
     assert evaluate(recording, estimates).position_error[-1] < 1e-3
 
 

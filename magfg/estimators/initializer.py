@@ -1,8 +1,8 @@
 """Global pose initialization with no prior: find T from a window of EPM configurations.
 
 1. Position search. |B| does not depend on orientation, so the field-norm cost
-   Σ_i (|B_i(p)| − |y_i|)² is evaluated at quasi-random (Halton) candidate positions
-   covering the workspace, all at once in numpy.
+   Σ_i (|B_i(p)| − |y_i|)² over a few configurations spread over the window is evaluated at
+   quasi-random (Halton) candidate positions covering the workspace, vectorized in numpy.
 2. The best well-separated candidates are refined on that cost (Levenberg–Marquardt on 3
    position unknowns).
 3. For each refined position the rotation has a closed form: the weighted Wahba problem
@@ -15,7 +15,7 @@
 
 The search is anytime (``Search``): its work is cut into pieces, each charged in work units
 before it runs (one unit ≈ one EPM field evaluation at one point in the vectorized candidate
-scoring; the other pieces are charged with the ``*_UNITS`` weights below, calibrated in
+scoring; the other pieces are charged with the ``PIECE_UNITS`` weights below, calibrated in
 ``benchmarks/bench_reinit.py``), so a real-time caller spends at most a budget per block and
 resumes the same attempt at the next block. An attempt with a seed pose (the last good one)
 polishes the seed first and falls back to the global search only if that gives no fix.
@@ -44,12 +44,24 @@ MIN_CONFIGURATIONS = 3
 MAX_REFINE_EVALUATIONS = 100  # residual evaluations of one candidate's position refinement
 MIN_CONFIGURATION_SPREAD = 1e-4  # m or rad: configurations closer than this count as one
 MAX_POLISH_ITERATIONS = 50  # GTSAM LM iterations of one pose's polish
-SCORE_CHUNK = 32  # candidate positions scored per piece
+SCORE_CHUNK = 256  # candidate positions scored per piece
+SCORE_CONFIGURATIONS = 8  # configurations, evenly spread over the window, that rank the candidates
 REFINE_EVALUATIONS_PER_PIECE = 10  # residual evaluations of one refinement piece
-# Work units per (configuration × EPM) of one piece of each kind (benchmarks/bench_reinit.py):
-SCORE_UNITS = 1.0  # per candidate scored
-REFINE_UNITS = 3.0  # per residual evaluation (with its Jacobian) of the position refinement
-POLISH_UNITS = 12.0  # per GTSAM LM iteration, and per marginal covariance
+# Work units of one piece of each kind: (fixed, per field evaluation at one point, i.e. per
+# configuration × EPM); one unit ≈ InitializerSettings.unit_seconds (benchmarks/bench_reinit.py).
+PIECE_UNITS = {
+    "check": (500.0, 2.0),  # the window's checks and factors; a Wahba rotation
+    "score": (0.0, 1.0),  # per candidate scored
+    "refine": (450.0, 0.5),  # per residual evaluation (with its Jacobian) of the position refinement
+    "polish": (1200.0, 0.5),  # per GTSAM LM iteration
+    "decide": (700.0, 0.5),  # the marginal covariance and the verdict
+}
+
+
+def piece_units(kind, size, count=1):
+    """Work units of ``count`` pieces' worth of ``kind`` on ``size`` field evaluations per point."""
+    fixed, per_evaluation = PIECE_UNITS[kind]
+    return count * (fixed + per_evaluation * size) if kind != "score" else count * per_evaluation * size
 
 
 @dataclass(frozen=True)
@@ -70,7 +82,7 @@ class InitializerSettings:
     # Real time: a real-time caller spends on the search at most this fraction of each block's
     # duration, at unit_seconds of compute per work unit (one core, benchmarks/bench_reinit.py).
     budget_fraction: float = 0.8
-    unit_seconds: float = 2e-6  # s
+    unit_seconds: float = 2.5e-6  # s
 
 
 @dataclass
@@ -222,7 +234,8 @@ class Search:
     returns the ``InitResult`` once the attempt is decided, else None (call again later: the
     attempt resumes where it stopped). A piece larger than a whole budget still runs when it is
     the first of its call (the search never stalls) and is counted in ``overruns``.
-    ``units`` is the total spent so far.
+    ``units`` is the total spent so far, ``last_piece`` the kind of the last piece run
+    ("check", "score", "refine", "polish", "decide").
     """
 
     def __init__(self, initializer, blocks, seed=None):
@@ -231,31 +244,33 @@ class Search:
         self.units = 0.0
         self.overruns = 0
         self.result = None
+        self.last_piece = None
         self._steps = self._attempt(seed)
-        self._next_cost = next(self._steps, None)
+        self._next = next(self._steps)
 
     def advance(self, budget):
         spent = 0.0
         while self.result is None:
-            cost = self._next_cost
+            kind, cost = self._next
             if spent + cost > budget:
                 if spent > 0:
                     return None
                 self.overruns += 1
             spent += cost
             self.units += cost
+            self.last_piece = kind
             try:
-                self._next_cost = self._steps.send(None)
+                self._next = self._steps.send(None)
             except StopIteration as done:
                 self.result = done.value
         return self.result
 
     def _attempt(self, seed):
-        """Generator: yields each piece's cost in work units before running it; returns the InitResult."""
+        """Generator: yields each piece's (kind, cost in work units) before running it; returns the InitResult."""
         ini, window = self.initializer, self.window
         k = len(window.mag)
         size = k * len(ini.epm_moment)  # field evaluations at one point
-        yield size
+        yield "check", piece_units("check", size)
         reason = ini._window_reason(window)
         if reason is not None:
             return InitResult(False, reason, configurations=k)
@@ -265,24 +280,26 @@ class Search:
             graph.add(factor)
         if seed is not None:
             seeded = yield from self._polish(graph, seed, size)
-            yield POLISH_UNITS * size
+            yield "decide", piece_units("decide", size)
             result = ini._decide(graph, [seeded], k)
             if result.ok:
                 return result
         measured_norm = np.linalg.norm(window.mag, axis=-1)
+        # The ranking needs only a coarse cost; the refinement and the polish use every configuration.
+        pick = np.unique(np.linspace(0, k - 1, min(k, SCORE_CONFIGURATIONS)).round().astype(int))
         costs = []
         for start in range(0, len(ini.candidates), SCORE_CHUNK):
             points = ini.candidates[start:start + SCORE_CHUNK]
-            yield SCORE_UNITS * len(points) * size
-            costs.append(ini._norm_costs(points, measured_norm, window.epm_position, window.epm_axis))
+            yield "score", piece_units("score", len(pick) * len(ini.epm_moment), len(points))
+            costs.append(ini._norm_costs(points, measured_norm[pick], window.epm_position[pick], window.epm_axis[pick]))
         residual, jacobian = ini._norm_residual(window, measured_norm)
         solutions = []
         for p in ini._separated(np.concatenate(costs)):
             p = yield from self._refine(residual, jacobian, p, size)
-            yield size
+            yield "check", piece_units("check", size)
             rotation = ini._orientation(p, window.mag, window.epm_position, window.epm_axis, window.up_sensor)
             solutions.append((yield from self._polish(graph, gtsam.Pose3(gtsam.Rot3(rotation), p), size)))
-        yield POLISH_UNITS * size
+        yield "decide", piece_units("decide", size)
         return ini._decide(graph, solutions, k)
 
     @staticmethod
@@ -293,7 +310,7 @@ class Search:
         evaluations = 0
         while evaluations < MAX_REFINE_EVALUATIONS:
             step = min(REFINE_EVALUATIONS_PER_PIECE, MAX_REFINE_EVALUATIONS - evaluations)
-            yield REFINE_UNITS * step * size
+            yield "refine", piece_units("refine", size, step)
             fit = least_squares(residual, p, jac=jacobian, method="lm", max_nfev=step)
             p, evaluations = fit.x, evaluations + step
             if fit.status != 0:  # converged (0: evaluation cap reached)
@@ -310,7 +327,7 @@ class Search:
         optimizer = gtsam.LevenbergMarquardtOptimizer(graph, values, params)
         error = optimizer.error()
         for _ in range(MAX_POLISH_ITERATIONS):
-            yield POLISH_UNITS * size
+            yield "polish", piece_units("polish", size)
             optimizer.iterate()
             new_error = optimizer.error()
             converged = gtsam.checkConvergence(params, error, new_error)
