@@ -12,9 +12,9 @@ The IMU variant needs ``SmootherSettings.motion_model``; without it the script s
 the others (then "smoother" is today's default, the random walk).
 
 Per speed and estimator: median / p95 position and orientation error over the ok estimates after
-the first fix; lost: episodes of ≥ 3 consecutive blocks, after the first fix, whose estimate is not
-ok or outside the paper's tolerance; tracked: fraction of runs with a fix within 5 s, no lost
-episode and the last estimate ok and within tolerance; RTF: compute (process CPU time, one thread)
+the first fix; lost: episodes of ≥ 3 consecutive blocks, after the first fix, with no estimate or
+one outside the paper's tolerance; tracked: fraction of runs with a fix within 5 s, no lost
+episode and the last block's estimate within tolerance; RTF: compute (process CPU time, one thread)
 over data time, median and max over the runs, re-initializations included.
 Prints a Markdown table and saves a figure (error vs speed, log y).
 
@@ -95,8 +95,10 @@ def run_one(rig, make, speed_mm_s, run, seconds):
     evaluation = evaluate(recording, after)
     ok = np.array([e.quality == "ok" for e in after])
     R_true, p_true = truth_at(recording, evaluation.t)
-    inside = within_tolerance(p_true, [e.position for e in after], R_true, [e.rotation for e in after])
-    good = ok & inside
+    inside = dict(zip(evaluation.t, within_tolerance(p_true, [e.position for e in after], R_true,
+                                                     [e.rotation for e in after])))
+    block_ends = recording.t[rig.block - 1::rig.block]
+    good = [inside.get(t, False) for t in block_ends[block_ends >= after[0].t]]  # no estimate: not tracked
     lost = lost_episodes(good)
     tracked = after[0].t <= FIX_WITHIN_S and lost == 0 and bool(good[-1])
     return dict(position=evaluation.position_error[ok], angle=evaluation.angle_error_deg[ok], lost=lost,

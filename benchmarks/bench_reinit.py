@@ -12,6 +12,10 @@ the seconds per work unit (search CPU time / units, against ``unit_seconds``), t
 block's compute over the block's duration, the real-time factor (compute / data time) and the
 search's work units on its costliest block against the budget.
 
+First, the calibration of ``initializer.PIECE_UNITS``: each piece of attempts on windows of 1, 4
+and 10 blocks (with and without a seed) run one at a time, µs of CPU per work unit by piece kind
+(the largest over the windows should stay below ``unit_seconds``).
+
 Run: python benchmarks/bench_reinit.py [--seconds 12]
 """
 
@@ -24,10 +28,14 @@ import argparse  # noqa: E402
 import time  # noqa: E402
 from dataclasses import replace  # noqa: E402
 
+import gtsam  # noqa: E402
 import numpy as np  # noqa: E402
 
 from factors.lie import so3_exp  # noqa: E402
 from magfg.core.rig import load_rig  # noqa: E402
+from magfg.estimators.blocks import BlockBuilder  # noqa: E402
+from magfg.estimators.initializer import GlobalInitializer  # noqa: E402
+from magfg.estimators.outliers import SampleScreen  # noqa: E402
 from magfg.estimators.smoother import FixedLagLocalizer  # noqa: E402
 from magfg.sim.simulator import SimulationSpec, simulate  # noqa: E402
 
@@ -46,6 +54,30 @@ def cases(seconds):
     yield "5 cm jump + 120°", before.epm_moment, ([s for s in before.samples() if s.t < JUMP_TIME]
                                                   + [s for s in after.samples() if s.t >= JUMP_TIME])
     yield "garbage", before.epm_moment, list(garbage.samples())
+
+
+def piece_costs(rig, recording, windows=(1, 4, 10)):
+    """{kind: largest µs per work unit over the windows}, one piece at a time."""
+    builder, blocks = BlockBuilder(SampleScreen(rig)), []
+    for sample in recording.samples():
+        builder.add(sample)
+        if len(builder) == rig.block:
+            blocks.append(builder.build())
+    initializer = GlobalInitializer(rig, recording.epm_moment)
+    seed = gtsam.Pose3(gtsam.Rot3(ROTATION), POSITION + 0.02)
+    worst = {}
+    for count in windows:
+        for start in (None, seed):
+            search, seconds, units = initializer.search(blocks[:count], seed=start), {}, {}
+            while search.result is None:
+                before, clock = search.units, time.process_time()
+                search.advance(0)  # exactly one piece
+                kind = search.last_piece
+                seconds[kind] = seconds.get(kind, 0.0) + time.process_time() - clock
+                units[kind] = units.get(kind, 0.0) + search.units - before
+            for kind in seconds:
+                worst[kind] = max(worst.get(kind, 0.0), 1e6 * seconds[kind] / units[kind])
+    return worst
 
 
 def measure(rig, epm_moment, samples):
@@ -74,6 +106,9 @@ def main():
     parser.add_argument("--seconds", type=float, default=12.0, help="data per case in s (default 12)")
     args = parser.parse_args()
     rig = load_rig()
+    costs = piece_costs(rig, simulate(SimulationSpec(seconds=6, seed=4, rotation=ROTATION, position=POSITION)))
+    print("µs per work unit by piece kind (largest over windows of 1, 4, 10 blocks): "
+          + ", ".join(f"{kind} {cost:.2f}" for kind, cost in costs.items()))
     print("| case | s per unit (setting) | costliest block / block duration | RTF | search units: costliest block / budget "
           "| search blocks | fixes |")
     print("|---|---:|---:|---:|---:|---:|---:|")

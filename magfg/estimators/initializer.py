@@ -61,7 +61,7 @@ PIECE_UNITS = {
 def piece_units(kind, size, count=1):
     """Work units of ``count`` pieces' worth of ``kind`` on ``size`` field evaluations per point."""
     fixed, per_evaluation = PIECE_UNITS[kind]
-    return count * (fixed + per_evaluation * size) if kind != "score" else count * per_evaluation * size
+    return count * (fixed + per_evaluation * size)
 
 
 @dataclass(frozen=True)
@@ -82,7 +82,7 @@ class InitializerSettings:
     # Real time: a real-time caller spends on the search at most this fraction of each block's
     # duration, at unit_seconds of compute per work unit (one core, benchmarks/bench_reinit.py).
     budget_fraction: float = 0.8
-    unit_seconds: float = 2.5e-6  # s
+    unit_seconds: float = 3e-6  # s (benchmarks/bench_reinit.py: 1.6-3.2 µs on a loaded 2-core machine)
 
 
 @dataclass
@@ -114,8 +114,8 @@ class GlobalInitializer:
         self.rig = rig
         self.epm_moment = np.asarray(epm_moment, dtype=float)
         self.settings = settings or InitializerSettings()
-        if not (0 < self.settings.budget_fraction and self.settings.unit_seconds > 0):
-            raise ValueError(f"the search budget needs budget_fraction > 0 and unit_seconds > 0, got "
+        if not (0 < self.settings.budget_fraction <= 1 and self.settings.unit_seconds > 0):
+            raise ValueError(f"the search budget needs 0 < budget_fraction ≤ 1 and unit_seconds > 0, got "
                              f"{self.settings.budget_fraction} and {self.settings.unit_seconds}")
         self.noise = graph_noise(rig)
         self.field_model = rig.field_model
