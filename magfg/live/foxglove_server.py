@@ -63,8 +63,12 @@ class FoxgloveLive:
                       file=sys.stderr)
 
     def on_sample(self, sample):
+        truth = None
+        if self.truth is not None:
+            rotation, position = self.truth([sample.t])
+            truth = rotation[0], position[0]
         self._log(self.channels.log_sample, sample.t, sample.mag, sample.accel, sample.epm_position, sample.epm_axis,
-                  self.truth)
+                  truth)
         self.next_sample(sample)
 
     def on_estimate(self, estimate):
@@ -85,7 +89,8 @@ class _PassThrough:
 def foxglove_sinks(port, rig, truth, on_sample, on_estimate):
     """Sinks that also serve each sample and estimate on ``port`` (None: no server, the sinks unchanged).
 
-    ``truth`` is the emulated static pose (rotation (3, 3), position (3,) m, world from sensor) or None.
+    ``truth`` is the emulated sensor's path, sample run times (n,) s → (rotation (n, 3, 3), position (n, 3) m,
+    world from sensor) as ``emulated.truth_poses`` gives it, or None.
     """
     if port is None:
         yield _PassThrough(on_sample, on_estimate)
