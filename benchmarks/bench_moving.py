@@ -138,9 +138,13 @@ def figure(table, names, path):
             ax.plot(speeds, [table[s, name][key][1] for s in speeds], "x--", alpha=0.6, label=f"{name} p95")
     axes[0].set_ylabel("position error (mm)")
     axes[1].set_ylabel("orientation error (°)")
+    speeds = sorted({speed for speed, _ in table})
     for ax in axes:
         ax.set_yscale("log")
         ax.set_xscale("symlog", linthresh=0.2)
+        ax.set_xlim(0.0, 1.2 * max(speeds))
+        ax.set_xticks(speeds, [f"{v:g}" for v in speeds])
+        ax.set_title("a speed without ok estimates has no point", fontsize=8)
         ax.set_xlabel("speed (mm/s); turn 2 °/s per mm/s, ≤ 45 °/s")
         ax.grid(True, which="both", alpha=0.3)
     axes[0].legend(fontsize=7)
