@@ -24,6 +24,10 @@ class Block:
     accel_count how many there were (0: no gravity measurement). t is the last sample's time;
     ``received`` the n samples it was made from, ``dropped`` {reason: count} of those whose
     field configuration was left out.
+
+    For a motion model the block also keeps every received sample's time ``t_samples`` (n,) s,
+    raw ``accel`` (n, 3) m/s² and ``gyro`` (n, 3) rad/s (sensor frame; None when any sample
+    lacks a gyro reading), and ``field_index`` (k,): which received sample each configuration is.
     """
 
     t: float
@@ -34,10 +38,21 @@ class Block:
     accel_count: int
     received: int = 0
     dropped: dict = field(default_factory=dict)
+    t_samples: np.ndarray | None = None
+    accel: np.ndarray | None = None
+    gyro: np.ndarray | None = None
+    field_index: np.ndarray | None = None
 
     @property
     def n_configurations(self):
         return len(self.mag)
+
+    @property
+    def t_field(self):
+        """(k,) s: the time of each configuration (all at ``t`` for a block built without sample times)."""
+        if self.t_samples is None:
+            return np.full(self.n_configurations, self.t)
+        return self.t_samples[self.field_index]
 
 
 def _direction(vector):
@@ -66,7 +81,7 @@ class BlockBuilder:
             self.account.record(sample, verdict)
         self._samples.append(sample)
         if verdict.field is None:
-            self._field_ok.append(sample)
+            self._field_ok.append(len(self._samples) - 1)
         else:
             self._dropped[verdict.field] = self._dropped.get(verdict.field, 0) + 1
         if verdict.accel is None:
@@ -74,8 +89,10 @@ class BlockBuilder:
 
     def build(self):
         """The ``Block`` of the samples added since the last build (at least one)."""
-        samples, mag_ok, accel_ok = self._samples, self._field_ok, self._accel_ok
+        samples, accel_ok = self._samples, self._accel_ok
+        mag_ok = [samples[i] for i in self._field_ok]
         up = _direction(np.sum(accel_ok, axis=0)) if accel_ok else None
+        gyro = None if any(s.gyro is None for s in samples) else np.array([s.gyro for s in samples], dtype=float)
         m = np.shape(samples[0].epm_position)[0]
         block = Block(
             t=samples[-1].t,
@@ -86,6 +103,10 @@ class BlockBuilder:
             accel_count=len(accel_ok) if up is not None else 0,
             received=len(samples),
             dropped=self._dropped,
+            t_samples=np.array([s.t for s in samples], dtype=float),
+            accel=np.array([s.accel for s in samples], dtype=float),
+            gyro=gyro,
+            field_index=np.array(self._field_ok, dtype=int),
         )
         self._samples, self._field_ok, self._accel_ok, self._dropped = [], [], [], {}
         return block

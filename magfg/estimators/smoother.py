@@ -1,8 +1,15 @@
 """Real-time localization: a GTSAM fixed-lag smoother over a chain of block poses.
 
-One Pose3 key per block of n samples (n = 1 allowed), the block's factors on it
-(``magfg.estimators.graph_factors``), and a between factor to the previous key for a random-walk
-motion model whose noise is given per second (default: the paper's Qn). Samples are
+One Pose3 key per block of n samples (n = 1 allowed), the block's factors on it, and a motion
+model to the previous key (``SmootherSettings.motion_model``): "imu" (velocity and IMU bias keys,
+GTSAM ``CombinedImuFactor``s, each magnetic sample at its IMU-predicted pose, the accelerometer
+no longer trusted as pure gravity), "constant_velocity" (velocity keys, each sample at
+p + v·(t − t_k), the gravity-direction factor kept), both in ``magfg.estimators.motion``, or
+"random_walk" (the block's factors on the key, ``magfg.estimators.graph_factors``, and a between
+factor whose noise is given per second, default the paper's Qn); "auto" picks "imu" when the
+samples carry gyro readings. A block the IMU says was at rest (``motion.RestDetector``;
+``at_rest``) gets a zero-velocity prior and a tight between factor, so a static sensor's
+information accumulates over the lag and beyond it (marginalized, not forgotten). Samples are
 pushed one at a time; when a block completes, the smoother is updated and the estimate
 of the newest key with its marginal covariance is returned — the real-time answer.
 
@@ -28,6 +35,10 @@ import gtsam
 import numpy as np
 
 from magfg.estimators.blocks import BlockBuilder
+from magfg.estimators.imu import bias_prior_sigmas, preintegrate, preintegration_params
+from magfg.estimators.motion import (RestDetector, constant_velocity_factor, in_block_offsets, moving_block_factor,
+                                     resolve_motion_model)
+from factors.gtsam_factors import gravity_factor, noise_model
 from magfg.core.estimate import Estimate
 from magfg.estimators.graph_factors import block_factors
 from magfg.estimators.initializer import GlobalInitializer
@@ -51,6 +62,11 @@ class SmootherSettings:
     relinearize_threshold: float = 1e-3  # rad / m, iSAM2
     gate: QualityGate = BLOCK_GATE  # the check of every estimate
     self_calibrate: bool = False  # estimate the Hall offset and EPM moment scales as slowly varying keys
+    motion_model: str = "auto"  # "auto", "imu", "constant_velocity" or "random_walk" (magfg.estimators.motion)
+    acceleration_density: float = 0.02  # m/s²/√s: the constant-velocity model's velocity random walk
+    start_velocity_sigma: float = 0.05  # m/s: prior on the first velocity key of a graph (the robot's max speed)
+    rest_velocity_sigma: float = 1e-4  # m/s: the zero-velocity prior of a block at rest
+    rest_process_noise_scale: float = 1e-4  # × the random walk's variance between two keys at rest
 
 
 def motion_noise(noise, dt, scale=1.0):
@@ -89,6 +105,10 @@ class FixedLagLocalizer:
         self.last_init = None  # the latest InitResult
         self.fixes = 0  # number of (re)initializations
         self._pending = []  # blocks waiting for a fix
+        self.motion_model = None  # the resolved model, from the first block ("auto": whether it has gyro readings)
+        self.at_rest = None  # the rest detector's verdict on the latest block (None: no IMU readings)
+        self._rest = RestDetector(rig.imu)
+        self._imu_params = preintegration_params(rig)
         self._reset_graph()
 
     def _reset_graph(self):
@@ -101,6 +121,10 @@ class FixedLagLocalizer:
         self._last_t = None
         self._last_pose = None
         self._bad_blocks = 0
+        self._keys_in_graph = 0
+        self._last_velocity = np.zeros(3)
+        self._bias = gtsam.imuBias.ConstantBias()
+        self._last_reading = None  # (t, gyro, accel) of the previous key's sample
         self._newest_factors = []
         self._recent = []  # (t, rig_error_terms) of the blocks within the lag: the rig errors' share of the covariance
 
@@ -126,6 +150,8 @@ class FixedLagLocalizer:
         if len(self._builder) < self.block:
             return None
         block = self._builder.build()
+        if self.motion_model is None:
+            self.motion_model = resolve_motion_model(self.settings.motion_model, block.gyro is not None)
         if self.status != "tracking":
             return self._search(block)
         return self._track(block)
@@ -164,27 +190,13 @@ class FixedLagLocalizer:
         values = gtsam.Values()
         stamps = {}
         for block in blocks:
-            key = gtsam.symbol("x", self._key_index)
-            self._key_index += 1
-            if self._calibration is None:
-                self._newest_factors = block_factors(key, block, self.epm_moment, self.noise, self.rig.up_world,
-                                                     field_model=self.rig.field_model, stacked=self.settings.stacked,
-                                                     with_norm=self.settings.with_norm, robust=self.settings.robust)
-            else:
-                keys = (key,) + self._calibration.add(self._key_index - 1, block.t, graph, values, stamps)
-                self._newest_factors = calibrated_block_factors(keys, block, self.epm_moment, self.noise,
-                                                                self.rig.up_world, field_model=self.rig.field_model,
-                                                                robust=self.settings.robust)
-            for factor in self._newest_factors:
-                graph.add(factor)
-            if self._last_key is not None:
-                noise = motion_noise(self.noise, block.t - self._last_t, self.settings.process_noise_scale)
-                graph.add(gtsam.BetweenFactorPose3(self._last_key, key, gtsam.Pose3(), noise))
-            values.insert(key, initial_pose)
-            stamps[key] = block.t
-            self._last_key, self._last_t = key, block.t
+            initial_pose = self._add_block(block, graph, values, stamps, initial_pose)
         self._smoother.update(graph, values, stamps)
         self._last_pose = self._smoother.calculateEstimatePose3(self._last_key)
+        if self.motion_model != "random_walk":
+            self._last_velocity = np.asarray(self._smoother.calculateEstimateVector(self._velocity_key(self._last_key)))
+        if self.motion_model == "imu":
+            self._bias = self._smoother.calculateEstimateConstantBias(self._bias_key(self._last_key))
         if self._calibration is not None:
             self._calibration.update_guess(self._smoother)
         self._newest_chi2, self._newest_rows = self._own_chi2()
@@ -202,10 +214,103 @@ class FixedLagLocalizer:
                         position=np.asarray(self._last_pose.translation()), covariance=covariance,
                         quality=quality, reason=reason)
 
+    def _add_block(self, block, graph, values, stamps, initial_pose):
+        """Add the block's key(s), its factors and its motion factors to the previous key to the
+        update; return the initial pose guess of the next block's key."""
+        index = self._key_index
+        key, velocity_key, bias_key = (gtsam.symbol(c, index) for c in "xvb")
+        self._key_index += 1
+        self._keys_in_graph += 1
+        model, previous, dt = self.motion_model, self._last_key, None if self._last_key is None else block.t - self._last_t
+        self.at_rest = self._rest.at_rest(block, self._bias.gyroscope(), bias_known=self._keys_in_graph > 5)
+        tighten = bool(self.at_rest) and model != "random_walk"  # today's model stays as it was
+        moving_field = model != "random_walk" and self._calibration is None
+        if self._calibration is not None:
+            keys = (key,) + self._calibration.add(index, block.t, graph, values, stamps)
+            factors = calibrated_block_factors(keys, block, self.epm_moment, self.noise, self.rig.up_world,
+                                               field_model=self.rig.field_model, robust=self.settings.robust)
+            if model == "imu":  # the accelerometer measures specific force: the IMU factors carry it
+                factors = factors[:1] if block.n_configurations else []
+        elif not moving_field:
+            factors = block_factors(key, block, self.epm_moment, self.noise, self.rig.up_world,
+                                    field_model=self.rig.field_model, stacked=self.settings.stacked,
+                                    with_norm=self.settings.with_norm, robust=self.settings.robust)
+        else:
+            factors = []
+            if block.n_configurations:
+                offsets = in_block_offsets(block, self.rig.gravity_world, self._bias, with_imu=model == "imu")
+                sigmas = noise_model(self.noise.field_sigmas(block.mag).ravel(), self.settings.robust)
+                factors.append(moving_block_factor(key, velocity_key, block, offsets, self.epm_moment, sigmas,
+                                                   self.rig.field_model))
+            if model == "constant_velocity" and block.accel_count:
+                sigma = self.noise.gravity / np.sqrt(block.accel_count)
+                factors.append(gravity_factor(key, block.up_sensor, self.rig.up_world, noise_model([sigma] * 3)))
+        self._newest_factors = factors
+        for factor in factors:
+            graph.add(factor)
+        velocity = self._last_velocity
+        if model != "random_walk":
+            if previous is None:
+                graph.add(gtsam.PriorFactorVector(velocity_key, np.zeros(3), gtsam.noiseModel.Isotropic.Sigma(
+                    3, self.settings.start_velocity_sigma)))
+                velocity = np.zeros(3)
+            if model == "imu" and previous is None:
+                sigmas = bias_prior_sigmas(self.rig, self.rig.error_budget(self.rig.factor_graph.assumed_errors).accel_bias)
+                graph.add(gtsam.PriorFactorConstantBias(bias_key, self._bias, gtsam.noiseModel.Diagonal.Sigmas(
+                    np.maximum(sigmas, 1e-4))))
+            elif model == "imu":
+                last_t, last_gyro, last_accel = self._last_reading
+                pim = preintegrate(self._imu_params, np.concatenate([[last_t], block.t_samples]),
+                                   np.vstack([last_gyro, block.gyro]), np.vstack([last_accel, block.accel]),
+                                   last_t, block.t, self._bias)
+                graph.add(gtsam.CombinedImuFactor(previous, self._velocity_key(previous), key, velocity_key,
+                                                  self._bias_key(previous), bias_key, pim))
+                state = pim.predict(gtsam.NavState(initial_pose.rotation(), initial_pose.translation(), velocity),
+                                    self._bias)
+                initial_pose, velocity = state.pose(), np.asarray(state.velocity())
+            elif previous is not None:  # constant velocity
+                rotation = motion_noise(self.noise, dt, self.settings.process_noise_scale).sigmas()[:3]
+                position = np.sqrt(self.settings.process_noise_scale * dt * self.noise.position_per_sqrt_second ** 2
+                                   + self.settings.acceleration_density ** 2 * dt ** 3 / 3.0)
+                graph.add(constant_velocity_factor(previous, self._velocity_key(previous), key, dt,
+                                                   np.concatenate([rotation, [position] * 3])))
+                graph.add(gtsam.BetweenFactorVector(self._velocity_key(previous), velocity_key, np.zeros(3),
+                                                     gtsam.noiseModel.Isotropic.Sigma(
+                                                         3, self.settings.acceleration_density * np.sqrt(dt))))
+                initial_pose = gtsam.Pose3(initial_pose.rotation(), np.asarray(initial_pose.translation()) + velocity * dt)
+            if tighten:
+                graph.add(gtsam.PriorFactorVector(velocity_key, np.zeros(3), gtsam.noiseModel.Isotropic.Sigma(
+                    3, self.settings.rest_velocity_sigma)))
+            values.insert(velocity_key, velocity)
+            stamps[velocity_key] = block.t
+            if model == "imu":
+                values.insert(bias_key, self._bias)
+                stamps[bias_key] = block.t
+        if previous is not None and (model == "random_walk" or tighten):
+            scale = self.settings.process_noise_scale * (self.settings.rest_process_noise_scale if tighten else 1.0)
+            graph.add(gtsam.BetweenFactorPose3(previous, key, gtsam.Pose3(), motion_noise(self.noise, dt, scale)))
+        values.insert(key, initial_pose)
+        stamps[key] = block.t
+        self._last_key, self._last_t = key, block.t
+        self._last_velocity = velocity
+        if block.gyro is not None:
+            self._last_reading = (block.t_samples[-1], block.gyro[-1], block.accel[-1])
+        return initial_pose
+
+    @staticmethod
+    def _velocity_key(pose_key):
+        return gtsam.symbol("v", gtsam.Symbol(pose_key).index())
+
+    @staticmethod
+    def _bias_key(pose_key):
+        return gtsam.symbol("b", gtsam.Symbol(pose_key).index())
+
     def _own_chi2(self):
         """(χ², rows) of the newest block's own factors at its current estimate."""
         values = gtsam.Values()
         values.insert(self._last_key, self._last_pose)
+        if self.motion_model != "random_walk":
+            values.insert(self._velocity_key(self._last_key), self._last_velocity)
         if self._calibration is not None:
             for key, value in zip(self._calibration.keys, self._calibration.guess):
                 values.insert(key, value)

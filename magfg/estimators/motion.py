@@ -1,0 +1,169 @@
+"""Motion models of the fixed-lag smoother: each magnetic sample at its own pose.
+
+Design: one key per block (pose x_k, world-frame velocity v_k, with "imu" also the IMU bias b_k),
+at the time t_k of the block's last sample, joined to the previous block's keys by GTSAM's own
+factors (``CombinedImuFactor`` with "imu"; with "constant_velocity" a ``BetweenFactorVector3``
+velocity random walk and ``constant_velocity_factor``). A key per sample instead would multiply the
+graph by the block size (20) and iSAM2's cost with it, while over one block (0.4 s) the IMU predicts
+the pose to well under the field's noise (benchmarks/bench_imu.py: 0.7 mm after 1 s with the bias
+known), so the in-block poses are predicted from the block key rather than estimated:
+
+    sample i at τᵢ = t_k − tᵢ ≥ 0 before the key:  Rᵢ = R_k Dᵢ,  pᵢ = p_k − v_k τᵢ + ½ g τᵢ² + R_k cᵢ
+
+with Dᵢ = ΔR_{ik}ᵀ and cᵢ = Dᵢ (Δv_{ik} τᵢ − Δp_{ik}) from the readings preintegrated from tᵢ to t_k
+(GTSAM's ΔR, Δv, Δp convention: p_k = pᵢ + vᵢτ + ½gτ² + Rᵢ Δp_{ik}), about the bias estimate at the
+time the block is added (the bias is held fixed inside the block: over 0.4 s a 0.5 °/s gyro error
+turns 3.5 mrad, below the field's resolution of the pose; the IMU factors carry the bias).
+Without a gyro ("constant_velocity"): Dᵢ = I, cᵢ = 0 and no gravity term, pᵢ = p_k − v_k τᵢ.
+``moving_block_factor`` evaluates every sample's field at its pose, its Jacobian chained to the
+key's pose (right perturbation, as ``factors.models``) and velocity.
+
+Rest detection (``at_rest``): over a block, the mean gyro reading minus the bias estimate is
+compared with its noise (σ_g/√n per axis, plus the bias' own uncertainty) and the accelerometer's
+scatter with its white noise (χ² of the deviations from the block mean, 3(n − 1) degrees of
+freedom). Both thresholds are the 99.9 % quantiles, so a sensor at rest is called moving in about
+1 block of 500 per test; 20 °/s is ~70 σ of the gyro test, a 10 mm/s path's changing tilt or
+acceleration far beyond the accelerometer's.
+"""
+
+import gtsam
+import numpy as np
+from scipy.stats import chi2
+
+from factors.gtsam_factors import _fill_jacobian
+from factors.lie import hat, so3_exp
+from factors.models import field_in_sensor
+
+MOTION_MODELS = ("auto", "imu", "constant_velocity", "random_walk")
+REST_QUANTILE = 0.999  # of both rest tests
+REST_GYRO_BIAS_SIGMA = np.radians(0.05)  # rad/s: what remains of the gyro bias once estimated
+
+
+def resolve_motion_model(name, has_gyro):
+    """The model a smoother runs: "auto" is "imu" with gyro readings, else "constant_velocity"."""
+    if name not in MOTION_MODELS:
+        raise ValueError(f"unknown motion model {name!r}; choose one of {MOTION_MODELS}")
+    if name == "auto":
+        return "imu" if has_gyro else "constant_velocity"
+    if name == "imu" and not has_gyro:
+        raise ValueError("the imu motion model needs gyro readings; these samples have none")
+    return name
+
+
+def in_block_offsets(block, gravity_world, bias=None, with_imu=True):
+    """(τ (k,) s, D (k, 3, 3), c (k, 3) m, w (k, 3) m world) of the block's configurations relative
+    to its key at ``block.t`` (module docstring); ``bias`` a ``ConstantBias`` subtracted from the
+    readings. Without the IMU (or sample times): D = I, c = w = 0."""
+    k = block.n_configurations
+    tau = block.t - block.t_field
+    if not with_imu or block.gyro is None or block.t_samples is None:
+        return tau, np.broadcast_to(np.eye(3), (k, 3, 3)), np.zeros((k, 3)), np.zeros((k, 3))
+    bias = bias or gtsam.imuBias.ConstantBias()
+    gyro = block.gyro - bias.gyroscope()
+    accel = block.accel - bias.accelerometer()
+    dts = np.diff(block.t_samples)
+    steps = so3_exp(0.5 * (gyro[:-1] + gyro[1:]) * dts[:, None])
+    # forward from the block's first sample: ΔR, Δv, Δp (trapezoid specific force, as magfg.estimators.imu)
+    n = len(block.t_samples)
+    dR, dv, dp = np.empty((n, 3, 3)), np.zeros((n, 3)), np.zeros((n, 3))
+    dR[0] = np.eye(3)
+    for j, dt in enumerate(dts):
+        a = dR[j] @ (0.5 * (accel[j] + steps[j] @ accel[j + 1]))
+        dp[j + 1] = dp[j] + dv[j] * dt + 0.5 * a * dt * dt
+        dv[j + 1] = dv[j] + a * dt
+        dR[j + 1] = dR[j] @ steps[j]
+    i = block.field_index
+    Ri_T = np.swapaxes(dR[i], -1, -2)
+    dR_ik = Ri_T @ dR[-1]
+    dv_ik = np.einsum("kij,kj->ki", Ri_T, dv[-1] - dv[i])
+    dp_ik = np.einsum("kij,kj->ki", Ri_T, dp[-1] - dp[i] - dv[i] * tau[:, None])
+    D = np.swapaxes(dR_ik, -1, -2)
+    c = np.einsum("kij,kj->ki", D, dv_ik * tau[:, None] - dp_ik)
+    w = 0.5 * np.asarray(gravity_world, dtype=float) * (tau ** 2)[:, None]
+    return tau, D, c, w
+
+
+def sample_poses(R, p, v, offsets):
+    """World-from-sensor poses (k, 3, 3), (k, 3) of the configurations, from the key (R, p, v)."""
+    tau, D, c, w = offsets
+    return R @ D, p + c @ R.T - tau[:, None] * v + w
+
+
+def moving_block_factor(pose_key, velocity_key, block, offsets, epm_moment, noise, field_model):
+    """The block's field rows (3k) with configuration i at its own pose (``sample_poses``), on the
+    keys (Pose3, Vector3 velocity m/s world)."""
+    measured = np.array(block.mag, dtype=float)
+    epm_position, epm_axis = np.array(block.epm_position, dtype=float), np.array(block.epm_axis, dtype=float)
+    epm_moment = np.array(epm_moment, dtype=float)
+    tau, D, c, _ = (np.array(o, dtype=float) for o in offsets)
+    D_T = np.swapaxes(D, -1, -2)
+    rows = 3 * len(measured)
+
+    def error(this, values, H):
+        keys = this.keys()
+        pose = values.atPose3(keys[0])
+        R, p = pose.rotation().matrix(), np.asarray(pose.translation())
+        v = values.atVector(keys[1])
+        Ri, pi = sample_poses(R, p, v, offsets)
+        field, J = field_in_sensor(Ri, pi, epm_position, epm_axis, epm_moment, field_model)
+        if H is not None:
+            J_w, J_v = J[..., :3], J[..., 3:]
+            J_vD = J_v @ D_T
+            J_pose = np.concatenate([J_w @ D_T - J_vD @ hat(c), J_vD], axis=-1)
+            J_velocity = -tau[:, None, None] * (J_v @ np.swapaxes(Ri, -1, -2))
+            _fill_jacobian(H, J_pose.reshape(rows, 6), rows)
+            _fill_jacobian(H, J_velocity.reshape(rows, 3), rows, 3, index=1)
+        return (field - measured).ravel()
+
+    return gtsam.CustomFactor(noise, [pose_key, velocity_key], error)
+
+
+def constant_velocity_factor(previous_pose, previous_velocity, pose, dt, sigmas):
+    """Rows [Log(R_{k−1}ᵀ R_k) (rad), p_k − p_{k−1} − v_{k−1} dt (m, world)] on (x_{k−1}, v_{k−1}, x_k),
+    ``sigmas`` (6,): the orientation's random walk and the position's integrated velocity noise."""
+    dt = float(dt)
+
+    def error(this, values, H):
+        keys = this.keys()
+        a, b = values.atPose3(keys[0]), values.atPose3(keys[1])
+        v = values.atVector(keys[2])
+        Ra, Rb = a.rotation().matrix(), b.rotation().matrix()
+        relative = gtsam.Rot3(Ra.T @ Rb)
+        residual = np.concatenate([gtsam.Rot3.Logmap(relative),
+                                   np.asarray(b.translation()) - np.asarray(a.translation()) - v * dt])
+        if H is not None:
+            zero = np.zeros((3, 3))
+            H[0] = np.block([[-relative.matrix().T, zero], [zero, -Ra]])
+            H[1] = np.block([[np.eye(3), zero], [zero, Rb]])
+            H[2] = np.vstack([zero, -dt * np.eye(3)])
+        return residual
+
+    return gtsam.CustomFactor(gtsam.noiseModel.Diagonal.Sigmas(np.asarray(sigmas, dtype=float)),
+                              [previous_pose, pose, previous_velocity], error)
+
+
+class RestDetector:
+    """Whether a block's IMU readings say the sensor stood still (module docstring)."""
+
+    def __init__(self, imu, quantile=REST_QUANTILE):
+        self.gyro_noise, self.accel_noise = imu.gyro_noise, imu.accel_noise
+        self.gyro_bias_sigma = imu.gyro_turn_on_bias / np.sqrt(3.0)
+        self.quantile = quantile
+        self._gyro_threshold = chi2.ppf(quantile, 3)
+
+    def at_rest(self, block, gyro_bias=None, bias_known=False):
+        """True when both tests pass (without gyro readings only the accelerometer's); None
+        without sample readings. ``gyro_bias`` (3,) rad/s the current estimate, ``bias_known``
+        whether it has been estimated (else the turn-on spread is allowed for)."""
+        if block.accel is None or len(block.accel) < 2:
+            return None
+        n = len(block.accel)
+        scatter = np.sum((block.accel - block.accel.mean(axis=0)) ** 2) / self.accel_noise ** 2
+        if scatter > chi2.ppf(self.quantile, 3 * (n - 1)):
+            return False
+        if block.gyro is None:
+            return True
+        bias = np.zeros(3) if gyro_bias is None else np.asarray(gyro_bias, dtype=float)
+        bias_sigma = REST_GYRO_BIAS_SIGMA if bias_known else self.gyro_bias_sigma
+        variance = self.gyro_noise ** 2 / n + bias_sigma ** 2
+        return bool(np.sum((block.gyro.mean(axis=0) - bias) ** 2) / variance <= self._gyro_threshold)
