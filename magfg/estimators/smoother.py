@@ -63,7 +63,7 @@ class SmootherSettings:
     gate: QualityGate = BLOCK_GATE  # the check of every estimate
     self_calibrate: bool = False  # estimate the Hall offset and EPM moment scales as slowly varying keys
     motion_model: str = "auto"  # "auto", "imu", "constant_velocity" or "random_walk" (magfg.estimators.motion)
-    acceleration_density: float = 0.02  # m/s²/√s: the constant-velocity model's velocity random walk
+    acceleration_density: float = 0.005  # m/s²/√s: the constant-velocity model's velocity random walk
     start_velocity_sigma: float = 0.05  # m/s: prior on the first velocity key of a graph (the robot's max speed)
     rest_velocity_sigma: float = 1e-4  # m/s: the zero-velocity prior of a block at rest
     rest_process_noise_scale: float = 1e-4  # × the random walk's variance between two keys at rest

@@ -35,7 +35,9 @@ class MotionSpec:
     workspace (``MOVE_MARGIN`` inside every face), each eased with a raised-cosine speed profile
     (at rest at every waypoint, acceleration continuous), at mean speed ``speed`` m/s over the
     recording; the sensor turns at constant rate ``turn`` rad/s about a sensor-frame axis that
-    drifts on a great circle at ``MOVE_AXIS_DRIFT`` rad/s.
+    drifts on a great circle at ``MOVE_AXIS_DRIFT`` rad/s. ``stop`` > 0 makes a move stop-and-go: the
+    sensor stands still (position and rotation) for ``stop`` s at the start and at every waypoint, and
+    ``speed`` is the mean speed while moving.
     """
 
     kind: str = "static"
@@ -47,6 +49,7 @@ class MotionSpec:
     poses: int = 8  # static poses visited
     speed: float = 0.01  # m/s, move: mean speed along the path
     turn: float = np.radians(20.0)  # rad/s, move: turn rate
+    stop: float = 0.0  # s, move: rest at the start and at every waypoint (0: no stops)
 
     def __post_init__(self):
         if self.kind not in MOTIONS:
@@ -55,6 +58,8 @@ class MotionSpec:
             raise ValueError(f"a pose tour needs at least 1 pose, got {self.poses}")
         if not (np.isfinite(self.speed) and self.speed >= 0 and np.isfinite(self.turn) and self.turn >= 0):
             raise ValueError(f"a move needs a finite speed and turn rate ≥ 0, got {self.speed} m/s, {self.turn} rad/s")
+        if not (np.isfinite(self.stop) and self.stop >= 0):
+            raise ValueError(f"a move's stops need a finite duration ≥ 0 s, got {self.stop} s")
 
 
 @dataclass(frozen=True)
@@ -210,9 +215,12 @@ class _Move:
         normal = np.cross(axis, rng.normal(size=3))
         normal /= np.linalg.norm(normal)
         self.turn_axis, self.drift_normal, self.turn = axis, normal, motion.turn
+        self.stop = motion.stop
 
     def __call__(self, elapsed):
         elapsed = np.asarray(elapsed, dtype=float)
+        if self.stop > 0:
+            return self._stop_and_go(elapsed)
         n = len(elapsed)
         position, velocity, acceleration = np.repeat(self.waypoints[-1:], n, axis=0), np.zeros((n, 3)), np.zeros((n, 3))
         if len(self.durations):
@@ -230,6 +238,24 @@ class _Move:
             -elapsed[:, None] * drift)
         axis_now = so3_exp(elapsed[:, None] * drift) @ self.turn_axis
         return Kinematics(rotation, position, velocity, acceleration, self.turn * axis_now)
+
+
+    def _stop_and_go(self, elapsed):
+        """The path with a rest of ``stop`` s before every segment: elapsed time is mapped to moving
+        time, and the derivatives are zero while standing."""
+        cycles = np.concatenate([[0.0], np.cumsum(self.durations + self.stop)])
+        k = np.clip(np.searchsorted(cycles, elapsed, side="right") - 1, 0, len(self.durations))
+        local = elapsed - cycles[k]
+        moving = local > self.stop
+        moving_time = self.starts[np.minimum(k, len(self.starts) - 1)] + np.where(moving, local - self.stop, 0.0)
+        stop, self.stop = self.stop, 0.0
+        try:
+            motion = self(moving_time)
+        finally:
+            self.stop = stop
+        gate = moving[:, None].astype(float)
+        return Kinematics(motion.rotation, motion.position, gate * motion.velocity, gate * motion.acceleration,
+                          gate * motion.angular_rate)
 
 
 def _waypoints(position0, speed, duration, rig, rng):

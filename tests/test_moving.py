@@ -1,0 +1,128 @@
+"""The smoother's motion models (magfg.estimators.motion) against simulated ground truth.
+
+Exact-cylinder recordings with the realistic error budget. The moving runs start from the true
+pose (a stand-in initializer): what is tested is tracking, not the static-assuming global search.
+"""
+
+import gtsam
+import numpy as np
+import pytest
+
+from magfg.estimators.batch import batch_refine
+from magfg.estimators.blocks import blocks_of
+from magfg.estimators.initializer import InitResult
+from magfg.estimators.motion import in_block_offsets, moving_block_factor, resolve_motion_model, sample_poses
+from magfg.estimators.smoother import FixedLagLocalizer, SmootherSettings
+from magfg.sim.sensor_motion import MotionSpec
+from magfg.sim.simulator import SimulationSpec, simulate
+
+
+def rotation_at(recording, i):
+    return gtsam.Rot3.Quaternion(*recording.truth_orientation[i]).matrix()
+
+
+class TrueStart:
+    """Initializer stand-in: the true pose at the newest block's last sample."""
+
+    def __init__(self, recording):
+        self.recording = recording
+
+    def solve(self, blocks):
+        i = int(np.searchsorted(self.recording.t, blocks[-1].t))
+        return InitResult(True, "fix", rotation_at(self.recording, i), self.recording.truth_position[i])
+
+
+def moving_recording(seed, speed, turn_deg, seconds=8.0, stop=0.0):
+    motion = MotionSpec("move", speed=speed, turn=np.radians(turn_deg), stop=stop)
+    return simulate(SimulationSpec(seconds=seconds, seed=seed, motion=motion, errors="realistic", field_model="cylinder"))
+
+
+def track(rig, recording, true_start=True, **settings):
+    """(position errors m, rest verdicts) of the smoother's estimates over the recording."""
+    smoother = FixedLagLocalizer(rig, recording.epm_moment, settings=SmootherSettings(**settings),
+                                 initializer=TrueStart(recording) if true_start else None)
+    errors, rest = [], []
+    for sample in recording.samples():
+        estimate = smoother.push(sample)
+        if estimate is not None:
+            i = int(np.searchsorted(recording.t, estimate.t))
+            errors.append(np.linalg.norm(estimate.position - recording.truth_position[i]))
+            rest.append(smoother.at_rest)
+    return np.array(errors), rest, smoother
+
+
+def test_motion_model_names_resolve_and_refuse():
+    assert resolve_motion_model("auto", True) == "imu"
+    assert resolve_motion_model("auto", False) == "constant_velocity"
+    with pytest.raises(ValueError, match="gyro"):
+        resolve_motion_model("imu", False)
+    with pytest.raises(ValueError, match="unknown motion model"):
+        resolve_motion_model("teleport", True)
+
+
+def test_in_block_poses_follow_the_true_path_and_the_factor_jacobian_matches_finite_differences(rig):
+    recording = moving_recording(1, 0.01, 20.0, seconds=2.0)
+    block = blocks_of(recording, rig.block, rig=rig)[2]
+    offsets = in_block_offsets(block, rig.gravity_world,
+                               gtsam.imuBias.ConstantBias(recording.truth_rig_accel_bias, recording.attrs["truth_gyro_bias"]))
+    k = int(np.searchsorted(recording.t, block.t))
+    R, p = rotation_at(recording, k), recording.truth_position[k]
+    v = (recording.truth_position[k + 1] - recording.truth_position[k - 1]) * rig.rate / 2.0
+    rotations, positions = sample_poses(R, p, v, offsets)
+    samples = k - rig.block + 1 + block.field_index
+    assert np.abs(positions - recording.truth_position[samples]).max() < 2e-4  # m, over 0.4 s at 10 mm/s
+    truth = np.array([rotation_at(recording, i) for i in samples])
+    assert np.abs(rotations - truth).max() < 2e-3  # 0.1° after turning up to 8°
+    factor = moving_block_factor(1, 2, block, offsets, recording.epm_moment,
+                                 gtsam.noiseModel.Unit.Create(3 * block.n_configurations), rig.field_model)
+    values = gtsam.Values()
+    values.insert(1, gtsam.Pose3(gtsam.Rot3(R), p))
+    values.insert(2, v)
+    analytic = factor.linearize(values).jacobian()[0]
+    base, numeric, h = factor.unwhitenedError(values), [], 1e-6
+    for j in range(9):
+        shifted = gtsam.Values()
+        shifted.insert(1, values.atPose3(1).retract(np.eye(6)[j] * h) if j < 6 else values.atPose3(1))
+        shifted.insert(2, v + (np.eye(3)[j - 6] * h if j >= 6 else 0.0))
+        numeric.append((factor.unwhitenedError(shifted) - base) / h)
+    numeric = np.array(numeric).T
+    assert np.abs(analytic - numeric).max() < 1e-4 * np.abs(numeric).max()
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_imu_smoother_tracks_10_mm_per_s_and_20_deg_per_s(rig, seed):
+    errors, _, smoother = track(rig, moving_recording(seed, 0.01, 20.0))
+    assert smoother.motion_model == "imu" and smoother.fixes == 1 and smoother.status == "tracking"
+    assert np.median(errors) < 3e-3
+    assert errors[-1] < 6e-3
+
+
+def test_without_gyro_constant_velocity_tracks_1_mm_per_s(rig):
+    recording = moving_recording(5, 0.001, 2.0)
+    recording.gyro = None
+    errors, _, smoother = track(rig, recording)
+    assert smoother.motion_model == "constant_velocity" and smoother.fixes == 1
+    assert np.median(errors) < 5e-3
+
+
+def test_rest_detector_switches_on_a_stop_and_go_path(rig):
+    recording = moving_recording(4, 0.01, 20.0, seconds=12.0, stop=2.0)
+    errors, rest, _ = track(rig, recording)
+    ends = np.searchsorted(recording.t, np.arange(1, len(rest) + 1) * rig.block / rig.rate - 0.5 / rig.rate)
+    still = [not np.any(np.diff(recording.truth_position[i - rig.block + 1:i + 1], axis=0)) for i in ends]
+    agree = np.mean([bool(r) == s for r, s in zip(rest, still)])
+    assert any(still) and not all(still)
+    assert agree > 0.9
+    assert np.median(errors) < 3e-3
+
+
+def test_static_smoother_is_within_1_3_of_the_static_batch(rig):
+    ratios = []
+    for seed in (0, 1, 2):
+        recording = simulate(SimulationSpec(seconds=8.0, seed=seed, errors="realistic", field_model="cylinder"))
+        errors, rest, _ = track(rig, recording, true_start=False)
+        batch = batch_refine(recording, rig, static=True).estimates[-1]
+        batch_error = np.linalg.norm(batch.position - recording.truth_position[-1])
+        assert all(rest[-5:])
+        ratios.append(errors[-1] / max(batch_error, 1e-4))
+    assert np.median(ratios) < 1.3
