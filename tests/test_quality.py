@@ -16,7 +16,7 @@ from magfg.estimators import outliers
 from magfg.estimators.batch import batch_refine
 from magfg.estimators.ekf import PaperEKF
 from magfg.estimators.quality import QualityGate, assess, worst_sigmas
-from magfg.estimators.smoother import FixedLagLocalizer
+from magfg.estimators.smoother import FixedLagLocalizer, SmootherSettings
 from magfg.sim.sensor_model import draw_errors, read_sensors
 from magfg.sim.simulator import SimulationSpec, simulate
 
@@ -185,9 +185,11 @@ def test_the_ekf_calls_a_window_of_still_epms_unobservable(rig, clean):
 
 def test_epms_that_stop_make_the_smoother_unobservable_about_gravity(rig, clean):
     """After a fix the EPMs stop: one configuration leaves rotation about gravity undetermined,
-    so the marginal σ of that rotation grows with the random walk until the gate says so."""
+    so the marginal σ of that rotation grows with the random walk until the gate says so (the
+    random-walk model: with the gyro's IMU chain the heading is carried by the gyro)."""
     recording = frozen_epms(clean, 200, rig)
-    _, estimates = run(rig, recording, "smoother")
+    estimator = FixedLagLocalizer(rig, recording.epm_moment, settings=SmootherSettings(motion_model="random_walk"))
+    estimates = [e for s in recording.samples() if (e := estimator.push(s)) is not None]
     moving = [e for e in estimates if e.t < recording.t[200]]
     assert moving and all(e.ok for e in moving)
     last = estimates[-1]

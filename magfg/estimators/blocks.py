@@ -27,7 +27,9 @@ class Block:
 
     For a motion model the block also keeps every received sample's time ``t_samples`` (n,) s,
     raw ``accel`` (n, 3) m/s² and ``gyro`` (n, 3) rad/s (sensor frame; None when any sample
-    lacks a gyro reading), and ``field_index`` (k,): which received sample each configuration is.
+    lacks a gyro reading), ``field_index`` (k,): which received sample each configuration is, and
+    ``imu_ok``: whether every sample's accelerometer reading passed the screen and its gyro reading
+    is finite (what an IMU chain may integrate).
     """
 
     t: float
@@ -42,6 +44,7 @@ class Block:
     accel: np.ndarray | None = None
     gyro: np.ndarray | None = None
     field_index: np.ndarray | None = None
+    imu_ok: bool = False
 
     @property
     def n_configurations(self):
@@ -107,6 +110,7 @@ class BlockBuilder:
             accel=np.array([s.accel for s in samples], dtype=float),
             gyro=gyro,
             field_index=np.array(self._field_ok, dtype=int),
+            imu_ok=gyro is not None and len(accel_ok) == len(samples) and bool(np.all(np.isfinite(gyro))),
         )
         self._samples, self._field_ok, self._accel_ok, self._dropped = [], [], [], {}
         return block

@@ -18,7 +18,7 @@ Without a gyro ("constant_velocity"): Dᵢ = I, cᵢ = 0 and no gravity term, p�
 ``moving_block_factor`` evaluates every sample's field at its pose, its Jacobian chained to the
 key's pose (right perturbation, as ``factors.models``) and velocity.
 
-Rest detection (``at_rest``): over a block, the mean gyro reading minus the bias estimate is
+Rest detection (``RestDetector``): over the latest ``REST_WINDOW`` samples (at least a block), the mean gyro reading minus the bias estimate is
 compared with its noise (σ_g/√n per axis, plus the bias' own uncertainty) and the accelerometer's
 scatter with its white noise (χ² of the deviations from the block mean, 3(n − 1) degrees of
 freedom). Both thresholds are the 99.9 % quantiles, so a sensor at rest is called moving in about
@@ -36,6 +36,7 @@ from factors.models import field_in_sensor
 
 MOTION_MODELS = ("auto", "imu", "constant_velocity", "random_walk")
 REST_QUANTILE = 0.999  # of both rest tests
+REST_WINDOW = 20  # samples (0.4 s at 50 Hz) the rest tests look at
 REST_GYRO_BIAS_SIGMA = np.radians(0.05)  # rad/s: what remains of the gyro bias once estimated
 
 
@@ -151,19 +152,21 @@ class RestDetector:
         self.quantile = quantile
         self._gyro_threshold = chi2.ppf(quantile, 3)
 
-    def at_rest(self, block, gyro_bias=None, bias_known=False):
-        """True when both tests pass (without gyro readings only the accelerometer's); None
-        without sample readings. ``gyro_bias`` (3,) rad/s the current estimate, ``bias_known``
-        whether it has been estimated (else the turn-on spread is allowed for)."""
-        if block.accel is None or len(block.accel) < 2:
+    def at_rest(self, accel, gyro=None, gyro_bias=None, bias_known=False):
+        """True when both tests pass on the readings accel (n, 3) m/s² and gyro (n, 3) rad/s (sensor
+        frame; without gyro readings only the accelerometer's); None for fewer than 2 samples.
+        ``gyro_bias`` (3,) rad/s the current estimate, ``bias_known`` whether it has been estimated
+        (else the turn-on spread is allowed for)."""
+        accel = np.asarray(accel, dtype=float)
+        if len(accel) < 2:
             return None
-        n = len(block.accel)
-        scatter = np.sum((block.accel - block.accel.mean(axis=0)) ** 2) / self.accel_noise ** 2
+        n = len(accel)
+        scatter = np.sum((accel - accel.mean(axis=0)) ** 2) / self.accel_noise ** 2
         if scatter > chi2.ppf(self.quantile, 3 * (n - 1)):
             return False
-        if block.gyro is None:
+        if gyro is None:
             return True
         bias = np.zeros(3) if gyro_bias is None else np.asarray(gyro_bias, dtype=float)
         bias_sigma = REST_GYRO_BIAS_SIGMA if bias_known else self.gyro_bias_sigma
         variance = self.gyro_noise ** 2 / n + bias_sigma ** 2
-        return bool(np.sum((block.gyro.mean(axis=0) - bias) ** 2) / variance <= self._gyro_threshold)
+        return bool(np.sum((np.mean(gyro, axis=0) - bias) ** 2) / variance <= self._gyro_threshold)

@@ -36,7 +36,7 @@ import numpy as np
 
 from magfg.estimators.blocks import BlockBuilder
 from magfg.estimators.imu import bias_prior_sigmas, preintegrate, preintegration_params
-from magfg.estimators.motion import (RestDetector, constant_velocity_factor, in_block_offsets, moving_block_factor,
+from magfg.estimators.motion import (REST_WINDOW, RestDetector, constant_velocity_factor, in_block_offsets, moving_block_factor,
                                      resolve_motion_model)
 from factors.gtsam_factors import gravity_factor, noise_model
 from magfg.core.estimate import Estimate
@@ -47,6 +47,9 @@ from magfg.estimators.outliers import SampleScreen
 from magfg.estimators.quality import BLOCK_GATE, MAX_REDUCED_CHI2, QualityGate, assess_estimate, inflated
 from magfg.estimators.self_calibration import CalibrationChain, calibrated_block_factors, require_params
 from magfg.core.sample import SampleAccount
+
+
+BIAS_SETTLE = 2.0  # s of IMU chain after which the gyro bias counts as estimated (rest detector)
 
 
 @dataclass(frozen=True)
@@ -125,6 +128,7 @@ class FixedLagLocalizer:
         self._last_velocity = np.zeros(3)
         self._bias = gtsam.imuBias.ConstantBias()
         self._last_reading = None  # (t, gyro, accel) of the previous key's sample
+        self._imu_window = []  # the latest (accel, gyro) readings, for the rest detector
         self._newest_factors = []
         self._recent = []  # (t, rig_error_terms) of the blocks within the lag: the rig errors' share of the covariance
 
@@ -222,9 +226,11 @@ class FixedLagLocalizer:
         self._key_index += 1
         self._keys_in_graph += 1
         model, previous, dt = self.motion_model, self._last_key, None if self._last_key is None else block.t - self._last_t
-        self.at_rest = self._rest.at_rest(block, self._bias.gyroscope(), bias_known=self._keys_in_graph > 5)
+        self.at_rest = self._rest_verdict(block)
         tighten = bool(self.at_rest) and model != "random_walk"  # today's model stays as it was
         moving_field = model != "random_walk" and self._calibration is None
+        # an IMU link needs this block's readings and the previous key's; else the block is bridged at constant velocity
+        imu_link = model == "imu" and block.imu_ok and (previous is None or self._last_reading is not None)
         if self._calibration is not None:
             keys = (key,) + self._calibration.add(index, block.t, graph, values, stamps)
             factors = calibrated_block_factors(keys, block, self.epm_moment, self.noise, self.rig.up_world,
@@ -238,11 +244,13 @@ class FixedLagLocalizer:
         else:
             factors = []
             if block.n_configurations:
-                offsets = in_block_offsets(block, self.rig.gravity_world, self._bias, with_imu=model == "imu")
+                offsets = in_block_offsets(block, self.rig.gravity_world, self._bias, with_imu=imu_link)
                 sigmas = noise_model(self.noise.field_sigmas(block.mag).ravel(), self.settings.robust)
                 factors.append(moving_block_factor(key, velocity_key, block, offsets, self.epm_moment, sigmas,
                                                    self.rig.field_model))
-            if model == "constant_velocity" and block.accel_count:
+            # the accelerometer as gravity: without IMU factors, or on a graph's first key unless it is
+            # seen moving (no IMU factor holds its readings yet; the initializer assumed rest too)
+            if block.accel_count and (not imu_link or (previous is None and self.at_rest is not False)):
                 sigma = self.noise.gravity / np.sqrt(block.accel_count)
                 factors.append(gravity_factor(key, block.up_sensor, self.rig.up_world, noise_model([sigma] * 3)))
         self._newest_factors = factors
@@ -258,7 +266,7 @@ class FixedLagLocalizer:
                 sigmas = bias_prior_sigmas(self.rig, self.rig.error_budget(self.rig.factor_graph.assumed_errors).accel_bias)
                 graph.add(gtsam.PriorFactorConstantBias(bias_key, self._bias, gtsam.noiseModel.Diagonal.Sigmas(
                     np.maximum(sigmas, 1e-4))))
-            elif model == "imu":
+            elif imu_link:
                 last_t, last_gyro, last_accel = self._last_reading
                 pim = preintegrate(self._imu_params, np.concatenate([[last_t], block.t_samples]),
                                    np.vstack([last_gyro, block.gyro]), np.vstack([last_accel, block.accel]),
@@ -269,6 +277,12 @@ class FixedLagLocalizer:
                                     self._bias)
                 initial_pose, velocity = state.pose(), np.asarray(state.velocity())
             elif previous is not None:  # constant velocity
+                if model == "imu":  # a block the IMU cannot bridge: the bias key follows its random walk
+                    walk = np.sqrt(dt) * np.concatenate([np.full(3, self.rig.imu.accel_bias_random_walk),
+                                                         np.full(3, self.rig.imu.gyro_bias_random_walk)])
+                    graph.add(gtsam.BetweenFactorConstantBias(self._bias_key(previous), bias_key,
+                                                              gtsam.imuBias.ConstantBias(),
+                                                              gtsam.noiseModel.Diagonal.Sigmas(walk)))
                 rotation = motion_noise(self.noise, dt, self.settings.process_noise_scale).sigmas()[:3]
                 position = np.sqrt(self.settings.process_noise_scale * dt * self.noise.position_per_sqrt_second ** 2
                                    + self.settings.acceleration_density ** 2 * dt ** 3 / 3.0)
@@ -293,9 +307,19 @@ class FixedLagLocalizer:
         stamps[key] = block.t
         self._last_key, self._last_t = key, block.t
         self._last_velocity = velocity
-        if block.gyro is not None:
-            self._last_reading = (block.t_samples[-1], block.gyro[-1], block.accel[-1])
+        self._last_reading = (block.t_samples[-1], block.gyro[-1], block.accel[-1]) if block.imu_ok else None
         return initial_pose
+
+    def _rest_verdict(self, block):
+        """The rest detector on the latest ``REST_WINDOW`` (at least a block's) samples' IMU readings."""
+        if block.accel is None or (block.gyro is not None and not block.imu_ok) or block.accel_count < block.received:
+            self._imu_window = []
+            return None
+        gyro = block.gyro if block.gyro is not None else [None] * len(block.accel)
+        self._imu_window = (self._imu_window + list(zip(block.accel, gyro)))[-max(REST_WINDOW, self.block):]
+        accel = np.array([a for a, _ in self._imu_window])
+        gyro = None if any(g is None for _, g in self._imu_window) else np.array([g for _, g in self._imu_window])
+        return self._rest.at_rest(accel, gyro, self._bias.gyroscope(), bias_known=self._keys_in_graph * self.block / self.rig.rate > BIAS_SETTLE)
 
     @staticmethod
     def _velocity_key(pose_key):
