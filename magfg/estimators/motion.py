@@ -66,13 +66,13 @@ def in_block_offsets(block, gravity_world, bias=None, with_imu=True):
     steps = so3_exp(0.5 * (gyro[:-1] + gyro[1:]) * dts[:, None])
     # forward from the block's first sample: ΔR, Δv, Δp (trapezoid specific force, as magfg.estimators.imu)
     n = len(block.t_samples)
-    dR, dv, dp = np.empty((n, 3, 3)), np.zeros((n, 3)), np.zeros((n, 3))
+    dR = np.empty((n, 3, 3))
     dR[0] = np.eye(3)
-    for j, dt in enumerate(dts):
-        a = dR[j] @ (0.5 * (accel[j] + steps[j] @ accel[j + 1]))
-        dp[j + 1] = dp[j] + dv[j] * dt + 0.5 * a * dt * dt
-        dv[j + 1] = dv[j] + a * dt
+    for j in range(n - 1):
         dR[j + 1] = dR[j] @ steps[j]
+    a = np.einsum("nij,nj->ni", dR[:-1], 0.5 * (accel[:-1] + np.einsum("nij,nj->ni", steps, accel[1:])))
+    dv = np.concatenate([np.zeros((1, 3)), np.cumsum(a * dts[:, None], axis=0)])
+    dp = np.concatenate([np.zeros((1, 3)), np.cumsum(dv[:-1] * dts[:, None] + 0.5 * a * (dts ** 2)[:, None], axis=0)])
     i = block.field_index
     Ri_T = np.swapaxes(dR[i], -1, -2)
     dR_ik = Ri_T @ dR[-1]
