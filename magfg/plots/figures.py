@@ -45,26 +45,25 @@ def _error_panels(fig, axes, series, unit_scale, unit, title):
     return fig
 
 
-def position_error_figure(recording, runs):
-    """Position error (estimate − truth) per world axis in mm with ±3σ bands, ok estimates of every run."""
+def _error_figure(recording, runs, part, scale, unit, title):
+    """±3σ error panels of ``part`` ("position" or "orientation" of ``RunErrors``), ok estimates of every run."""
     fig, axes = _figure(3, sharex=True)
     series = []
     for run, colour in _colours(runs):
         errors = run_errors(recording, run)
         ok = run.ok
-        series.append((run.label, colour, errors.t[ok], errors.position[ok], errors.position_sigma[ok]))
-    return _error_panels(fig, axes, series, 1e3, "mm", "position error, world frame (estimate − truth), ±3σ")
+        series.append((run.label, colour, errors.t[ok], getattr(errors, part)[ok], getattr(errors, f"{part}_sigma")[ok]))
+    return _error_panels(fig, axes, series, scale, unit, title)
+
+
+def position_error_figure(recording, runs):
+    """Position error (estimate − truth) per world axis in mm with ±3σ bands, ok estimates of every run."""
+    return _error_figure(recording, runs, "position", 1e3, "mm", "position error, world frame (estimate − truth), ±3σ")
 
 
 def orientation_error_figure(recording, runs):
     """Orientation error Log(R_estᵀ R_true) per sensor axis in degrees with ±3σ bands."""
-    fig, axes = _figure(3, sharex=True)
-    series = []
-    for run, colour in _colours(runs):
-        errors = run_errors(recording, run)
-        ok = run.ok
-        series.append((run.label, colour, errors.t[ok], errors.orientation[ok], errors.orientation_sigma[ok]))
-    return _error_panels(fig, axes, series, np.degrees(1.0), "deg",
+    return _error_figure(recording, runs, "orientation", np.degrees(1.0), "deg",
                          "orientation error, sensor frame (Log(R_estᵀ R_true)), ±3σ")
 
 
