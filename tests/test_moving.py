@@ -10,7 +10,7 @@ import pytest
 
 from magfg.estimators.batch import batch_refine
 from magfg.estimators.blocks import blocks_of
-from magfg.estimators.initializer import InitResult
+from magfg.estimators.initializer import GlobalInitializer, InitResult
 from magfg.estimators.motion import in_block_offsets, moving_block_factor, resolve_motion_model, sample_poses
 from magfg.estimators.smoother import FixedLagLocalizer, SmootherSettings
 from magfg.sim.sensor_motion import MotionSpec
@@ -31,12 +31,14 @@ class TrueStart:
     def block_budget(self, seconds):
         return 0
 
-    def search(self, blocks, seed=None):
-        return Found(self.solve(blocks))
+    def search(self, blocks, seed=None, moving=False, bias=None):
+        return Found(self.solve(blocks, moving))
 
-    def solve(self, blocks):
+    def solve(self, blocks, moving=False):
         i = int(np.searchsorted(self.recording.t, blocks[-1].t))
-        return InitResult(True, "fix", rotation_at(self.recording, i), self.recording.truth_position[i])
+        t, p = self.recording.t, self.recording.truth_position
+        velocity = (p[i] - p[i - 1]) / (t[i] - t[i - 1]) if moving else None  # a moving fix: with its velocity
+        return InitResult(True, "fix", rotation_at(self.recording, i), p[i], velocity=velocity)
 
 
 class Found:
@@ -148,3 +150,35 @@ def test_static_smoother_is_within_1_3_of_the_static_batch(rig):
         assert all(rest[-5:])
         ratios.append(errors[-1] / max(batch_error, 1e-4))
     assert np.median(ratios) < 1.3
+
+
+@pytest.mark.parametrize("seed", [0, 1, 3])
+def test_a_moving_window_is_fixed_at_its_end_with_its_velocity(rig, seed):
+    """30 mm/s and 45 °/s over a 0.8 s window: the static search cannot explain it (no fix, or a wrong
+    one); modelling the window's motion from the IMU finds the pose at its last sample."""
+    recording = moving_recording(seed, 0.03, 45.0, seconds=3.0)
+    window = blocks_of(recording, rig.block, rig=rig)[4:6]
+    initializer = GlobalInitializer(rig, recording.epm_moment)
+    i = int(np.searchsorted(recording.t, window[-1].t))
+    true_velocity = (recording.truth_position[i + 1] - recording.truth_position[i - 1]) * rig.rate / 2.0
+    moving = initializer.search(window, moving=True).advance(np.inf)
+    assert moving.ok, moving.reason
+    assert np.linalg.norm(moving.position - recording.truth_position[i]) < 6e-3
+    assert np.linalg.norm(gtsam.Rot3.Logmap(gtsam.Rot3(rotation_at(recording, i).T @ moving.rotation))) < np.radians(4.0)
+    assert np.linalg.norm(moving.velocity - true_velocity) < 0.015
+    static = initializer.search(window).advance(np.inf)
+    assert not static.ok or np.linalg.norm(static.position - recording.truth_position[i]) > 0.01
+
+
+def test_the_smoother_finds_a_moving_sensor_with_no_prior(rig):
+    recording = moving_recording(3, 0.03, 45.0, seconds=6.0)
+    smoother = FixedLagLocalizer(rig, recording.epm_moment)
+    ok = []
+    for sample in recording.samples():
+        estimate = smoother.push(sample)
+        if estimate is not None and estimate.ok:
+            i = int(np.searchsorted(recording.t, estimate.t))
+            ok.append((estimate.t, np.linalg.norm(estimate.position - recording.truth_position[i])))
+    t, errors = np.array(ok).T
+    assert t[0] < 5.0  # s of data to the first ok estimate (a static window search found none in 30 s)
+    assert np.median(errors) < 5e-3

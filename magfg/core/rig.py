@@ -117,6 +117,7 @@ class RobotLimits:
 
     max_speed: float  # m/s
     max_angular_speed: float  # rad/s
+    max_acceleration: float = 0.1  # m/s²: what the accelerometer may read beside gravity while it moves
 
 
 @dataclass(frozen=True)

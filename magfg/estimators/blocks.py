@@ -58,7 +58,7 @@ class Block:
         return self.t_samples[self.field_index]
 
 
-def _direction(vector):
+def unit_direction(vector):
     """``vector`` / |vector|, or None when it has no direction (readings that cancel)."""
     norm = np.linalg.norm(vector)
     return vector / norm if norm > 1e-9 else None
@@ -94,7 +94,7 @@ class BlockBuilder:
         """The ``Block`` of the samples added since the last build (at least one)."""
         samples, accel_ok = self._samples, self._accel_ok
         mag_ok = [samples[i] for i in self._field_ok]
-        up = _direction(np.sum(accel_ok, axis=0)) if accel_ok else None
+        up = unit_direction(np.sum(accel_ok, axis=0)) if accel_ok else None
         gyro = None if any(s.gyro is None for s in samples) else np.array([s.gyro for s in samples], dtype=float)
         m = np.shape(samples[0].epm_position)[0]
         block = Block(
@@ -148,13 +148,17 @@ def blocks_of(recording, block_size, account=None, rig=None):
 
 
 def merge_blocks(blocks):
-    """Several blocks as one ``Block``: all their configurations, the count-weighted mean up direction."""
+    """Several blocks as one ``Block``: all their configurations, the count-weighted mean up direction,
+    and, when every block has them, their sample times, IMU readings and field indices (consecutive
+    blocks: what a motion model over the window integrates)."""
     weighted = [b.up_sensor * b.accel_count for b in blocks if b.accel_count]
-    up = _direction(np.sum(weighted, axis=0)) if weighted else None
+    up = unit_direction(np.sum(weighted, axis=0)) if weighted else None
     dropped = {}
     for b in blocks:
         for reason, n in b.dropped.items():
             dropped[reason] = dropped.get(reason, 0) + n
+    timed = all(b.t_samples is not None for b in blocks)
+    starts = np.cumsum([0] + [len(b.t_samples) for b in blocks[:-1]]) if timed else None
     return Block(
         t=blocks[-1].t,
         mag=np.concatenate([b.mag for b in blocks]),
@@ -164,4 +168,9 @@ def merge_blocks(blocks):
         accel_count=sum(b.accel_count for b in blocks) if up is not None else 0,
         received=sum(b.received for b in blocks),
         dropped=dropped,
+        t_samples=np.concatenate([b.t_samples for b in blocks]) if timed else None,
+        accel=np.concatenate([b.accel for b in blocks]) if timed else None,
+        gyro=np.concatenate([b.gyro for b in blocks]) if timed and all(b.gyro is not None for b in blocks) else None,
+        field_index=np.concatenate([b.field_index + s for b, s in zip(blocks, starts)]) if timed else None,
+        imu_ok=all(b.imu_ok for b in blocks),
     )

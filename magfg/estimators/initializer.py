@@ -13,6 +13,17 @@
    fix; otherwise the result says why not (unobservable, ambiguous, poor fit) and the
    caller keeps collecting data.
 
+A window is assumed static unless the caller says the sensor moves (``moving=True``, e.g. from
+``magfg.estimators.motion.RestDetector``). Then the pose is the one at the window's last sample
+with a velocity key beside it, and every configuration is at its own pose predicted from the
+IMU readings (``magfg.estimators.motion.in_block_offsets``: the gyro's rotation, the
+accelerometer's specific force; without a gyro, constant velocity): steps 1–3 run on the field
+and accelerometer readings rotated into the key's frame, the polish on ``moving_block_factor``
+with a velocity prior of the robot's top speed, and the accelerometer's direction stands for
+gravity only to within the robot's largest acceleration (rig.toml [robot]). Keep a moving
+window short (the smoother's ``moving_init_window``): over it the IMU's uncorrected bias and, for
+the position search, the travel must stay small against the field's resolution.
+
 The search is anytime (``Search``): its work is cut into pieces, each charged in work units
 before it runs (one unit ≈ one EPM field evaluation at one point in the vectorized candidate
 scoring; the other pieces are charged with the ``PIECE_UNITS`` weights below, calibrated in
@@ -30,13 +41,18 @@ import numpy as np
 from scipy.optimize import least_squares
 from scipy.stats import qmc
 
+from dataclasses import replace
+
+from factors.gtsam_factors import gravity_factor, noise_model
 from factors.models import field_norm
-from magfg.estimators.blocks import merge_blocks
+from magfg.estimators.blocks import merge_blocks, unit_direction
 from magfg.estimators.graph_factors import block_factors
+from magfg.estimators.motion import in_block_offsets, moving_block_factor
 from magfg.estimators.noise import graph_noise
 from magfg.estimators.quality import MAX_REDUCED_CHI2
 
 POSE_KEY = 0
+VELOCITY_KEY = 1  # a moving window's velocity (m/s, world)
 CANDIDATE_MARGIN = 0.02  # m searched beyond each workspace face
 # Two configurations make the pose observable (the paper's bound), but the position search
 # fits three unknowns to the field norms, so it needs at least three.
@@ -94,6 +110,7 @@ class InitResult:
     rotation: np.ndarray | None = None  # (3, 3) world from sensor
     position: np.ndarray | None = None  # (3,) m, world
     covariance: np.ndarray | None = None  # (6, 6) in [ω, v]
+    velocity: np.ndarray | None = None  # (3,) m/s world, of a moving window (the pose is at its last sample)
     reduced_chi2: float = float("nan")
     runner_up_delta_chi2: float = float("inf")  # scaled by the best fit's χ²/dof
     configurations: int = 0
@@ -131,10 +148,11 @@ class GlobalInitializer:
         """Try to fix the pose from ``blocks`` (``magfg.estimators.blocks.Block``), assumed static."""
         return self.search(blocks).advance(math.inf)
 
-    def search(self, blocks, seed=None):
+    def search(self, blocks, seed=None, moving=False, bias=None):
         """A resumable attempt (``Search``) on ``blocks``; ``seed`` (gtsam.Pose3, world from sensor)
-        is tried first."""
-        return Search(self, blocks, seed)
+        is tried first. ``moving``: the sensor moves over the window (module docstring), its IMU
+        readings corrected by ``bias`` (a ``gtsam.imuBias.ConstantBias``, default zero)."""
+        return Search(self, blocks, seed, moving, bias)
 
     def _window_reason(self, window):
         """Why the window cannot give a fix, or None."""
@@ -190,10 +208,11 @@ class GlobalInitializer:
         weights = np.concatenate([np.ones(k), [gravity_weight]])
         return _wahba(np.vstack([mag, up]), np.vstack([field_world, self.rig.up_world]), weights)
 
-    def _decide(self, graph, solutions, k):
+    def _decide(self, graph, solutions, k, moving=False):
         solutions.sort(key=lambda s: s[1])
         best, best_chi2 = solutions[0]
         pose = best.atPose3(POSE_KEY)
+        # (a moving window's velocity prior adds as many rows as the velocity unknowns)
         dof = max(1, sum(graph.at(i).dim() for i in range(graph.size())) - 6)
         reduced = best_chi2 / dof
         runner_up = float("inf")
@@ -206,6 +225,7 @@ class GlobalInitializer:
                 runner_up = (chi2 - best_chi2) / max(1.0, best_chi2 / dof)
                 break
         result = InitResult(False, "", pose.rotation().matrix(), np.asarray(pose.translation()),
+                            velocity=np.asarray(best.atVector(VELOCITY_KEY)) if moving else None,
                             reduced_chi2=reduced, runner_up_delta_chi2=runner_up, configurations=k)
         try:
             result.covariance = gtsam.Marginals(graph, best).marginalCovariance(POSE_KEY)
@@ -238,9 +258,21 @@ class Search:
     ("check", "score", "refine", "polish", "decide").
     """
 
-    def __init__(self, initializer, blocks, seed=None):
+    def __init__(self, initializer, blocks, seed=None, moving=False, bias=None):
         self.initializer = initializer
         self.window = merge_blocks(blocks)
+        self.moving = bool(moving)
+        # What steps 1-3 see: the readings in the frame of the key (the window's last sample).
+        self.view = self.window
+        if self.moving:
+            window = self.window
+            self.offsets = in_block_offsets(window, initializer.rig.gravity_world, bias,
+                                            with_imu=window.imu_ok and window.gyro is not None)
+            D = self.offsets[1]
+            up = window.up_sensor
+            if window.imu_ok and window.gyro is not None and len(D):
+                up = unit_direction(np.einsum("kij,kj->i", D, window.accel[window.field_index]))
+            self.view = replace(window, mag=np.einsum("kij,kj->ki", D, window.mag), up_sensor=up)
         self.units = 0.0
         self.overruns = 0
         self.result = None
@@ -265,23 +297,47 @@ class Search:
                 self.result = done.value
         return self.result
 
+    def _graph(self):
+        """The window's factors on the pose key (and, moving, the velocity key with its prior)."""
+        ini, window = self.initializer, self.window
+        graph = gtsam.NonlinearFactorGraph()
+        if not self.moving:
+            for factor in block_factors(POSE_KEY, window, ini.epm_moment, ini.noise, ini.rig.up_world,
+                                        field_model=ini.field_model):
+                graph.add(factor)
+            return graph
+        sigmas = noise_model(ini.noise.field_sigmas(window.mag).ravel())
+        graph.add(moving_block_factor(POSE_KEY, VELOCITY_KEY, window, self.offsets, ini.epm_moment, sigmas,
+                                      ini.field_model))
+        if self.view.up_sensor is not None:
+            sigma = np.hypot(ini.noise.gravity / np.sqrt(window.accel_count),
+                             ini.rig.robot.max_acceleration / ini.noise.gravity_norm)
+            graph.add(gravity_factor(POSE_KEY, self.view.up_sensor, ini.rig.up_world, noise_model([sigma] * 3)))
+        graph.add(gtsam.PriorFactorVector(VELOCITY_KEY, np.zeros(3),
+                                          gtsam.noiseModel.Isotropic.Sigma(3, ini.rig.robot.max_speed)))
+        return graph
+
+    def _values(self, pose):
+        values = gtsam.Values()
+        values.insert(POSE_KEY, pose)
+        if self.moving:
+            values.insert(VELOCITY_KEY, np.zeros(3))
+        return values
+
     def _attempt(self, seed):
         """Generator: yields each piece's (kind, cost in work units) before running it; returns the InitResult."""
-        ini, window = self.initializer, self.window
+        ini, window = self.initializer, self.view
         k = len(window.mag)
         size = k * len(ini.epm_moment)  # field evaluations at one point
         yield "check", piece_units("check", size)
         reason = ini._window_reason(window)
         if reason is not None:
             return InitResult(False, reason, configurations=k)
-        graph = gtsam.NonlinearFactorGraph()
-        for factor in block_factors(POSE_KEY, window, ini.epm_moment, ini.noise, ini.rig.up_world,
-                                    field_model=ini.field_model):
-            graph.add(factor)
+        graph = self._graph()
         if seed is not None:
-            seeded = yield from self._polish(graph, seed, size)
+            seeded = yield from self._polish(graph, self._values(seed), size)
             yield "decide", piece_units("decide", size)
-            result = ini._decide(graph, [seeded], k)
+            result = ini._decide(graph, [seeded], k, self.moving)
             if result.ok:
                 return result
         measured_norm = np.linalg.norm(window.mag, axis=-1)
@@ -298,9 +354,9 @@ class Search:
             p = yield from self._refine(residual, jacobian, p, size)
             yield "check", piece_units("check", size)
             rotation = ini._orientation(p, window.mag, window.epm_position, window.epm_axis, window.up_sensor)
-            solutions.append((yield from self._polish(graph, gtsam.Pose3(gtsam.Rot3(rotation), p), size)))
+            solutions.append((yield from self._polish(graph, self._values(gtsam.Pose3(gtsam.Rot3(rotation), p)), size)))
         yield "decide", piece_units("decide", size)
-        return ini._decide(graph, solutions, k)
+        return ini._decide(graph, solutions, k, self.moving)
 
     @staticmethod
     def _refine(residual, jacobian, p, size):
@@ -318,11 +374,9 @@ class Search:
         return p
 
     @staticmethod
-    def _polish(graph, pose, size):
-        """Generator: GTSAM's LM on the window from ``pose``, one iteration per piece; returns
+    def _polish(graph, values, size):
+        """Generator: GTSAM's LM on the window from ``values``, one iteration per piece; returns
         (values, χ²)."""
-        values = gtsam.Values()
-        values.insert(POSE_KEY, pose)
         params = gtsam.LevenbergMarquardtParams()
         optimizer = gtsam.LevenbergMarquardtOptimizer(graph, values, params)
         error = optimizer.error()

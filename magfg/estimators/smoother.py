@@ -16,7 +16,10 @@ of the newest key with its marginal covariance is returned — the real-time ans
 No prior pose is needed: until the first fix, blocks are collected and the
 ``GlobalInitializer``'s anytime search advances by at most its budget per block (a fraction of
 the block's duration in compute, ``InitializerSettings.budget_fraction``), so the search never
-makes the smoother fall behind the data. If tracking is lost (the newest blocks fit far worse
+makes the smoother fall behind the data. While the IMU says the sensor moves (the rest detector on
+the newest block), the search runs on the latest ``moving_init_window`` s only, with the window's
+motion modelled (``GlobalInitializer.search(moving=True)``), and the graph starts at the end of
+that window with the fix's velocity. If tracking is lost (the newest blocks fit far worse
 than the noise model allows, e.g. after a large unmodelled motion), the smoother restarts the
 search with the most recent blocks, trying the last good pose first.
 
@@ -62,6 +65,7 @@ class SmootherSettings:
     robust: str | None = None  # None, "huber" or "cauchy"
     process_noise_scale: float = 1.0  # × the paper's Qn density
     init_window: float = 4.0  # s of most recent blocks given to the initializer
+    moving_init_window: float = 0.8  # s, the same while the IMU says the sensor moves (the window's motion is modelled)
     lost_reduced_chi2: float = MAX_REDUCED_CHI2  # a block fitting worse than this is an outlier ...
     lost_after: int = 3  # ... and this many in a row mean the track is lost
     relinearize_threshold: float = 1e-3  # rad / m, iSAM2
@@ -133,6 +137,7 @@ class FixedLagLocalizer:
         self._bad_blocks = 0
         self._keys_in_graph = 0
         self._last_velocity = np.zeros(3)
+        self._start_velocity = np.zeros(3)  # m/s world: the first velocity key's initial value (a moving fix's)
         self._bias = gtsam.imuBias.ConstantBias()
         self._last_reading = None  # (t, gyro, accel) of the previous key's sample
         self._imu_window = []  # the latest (accel, gyro) readings, for the rest detector
@@ -175,7 +180,11 @@ class FixedLagLocalizer:
         horizon = block.t - self.settings.init_window
         self._pending = [b for b in self._pending if b.t > horizon]
         if self._attempt is None:
-            self._attempt = self.initializer.search(self._pending, seed=self._seed)
+            moving = self._seen_moving(block)
+            if moving:
+                self._pending = [b for b in self._pending if b.t > block.t - self.settings.moving_init_window]
+            self._attempt = self.initializer.search(self._pending, seed=self._seed, moving=moving, bias=self._bias)
+            self._attempt_end = block.t
         used = self._attempt.units
         result = self._attempt.advance(self.search_budget)
         spent = self._attempt.units - used
@@ -189,6 +198,9 @@ class FixedLagLocalizer:
             return None
         pose = gtsam.Pose3(gtsam.Rot3(result.rotation), result.position)
         pending, self._pending = self._pending, []
+        if result.velocity is not None:  # the fix is the pose at the end of its window: the graph starts there
+            pending = [b for b in pending if b.t >= self._attempt_end]
+            self._start_velocity = result.velocity
         self.status = "tracking"
         self.fixes += 1
         # All pending blocks go in one update: with small blocks a single key alone can be
@@ -281,7 +293,7 @@ class FixedLagLocalizer:
             if previous is None:
                 graph.add(gtsam.PriorFactorVector(velocity_key, np.zeros(3), gtsam.noiseModel.Isotropic.Sigma(
                     3, self.settings.start_velocity_sigma)))
-                velocity = np.zeros(3)
+                velocity = self._start_velocity
             if model == "imu" and previous is None:
                 sigmas = bias_prior_sigmas(self.rig, self.rig.error_budget(self.rig.factor_graph.assumed_errors).accel_bias)
                 graph.add(gtsam.PriorFactorConstantBias(bias_key, self._bias, gtsam.noiseModel.Diagonal.Sigmas(
@@ -329,6 +341,14 @@ class FixedLagLocalizer:
         self._last_velocity = velocity
         self._last_reading = (block.t_samples[-1], block.gyro[-1], block.accel[-1]) if block.imu_ok else None
         return initial_pose
+
+    def _seen_moving(self, block):
+        """Whether the block's own IMU readings say the sensor moved (how the search models its window)."""
+        if self.motion_model == "random_walk" or block.accel is None or block.accel_count < block.received \
+                or (block.gyro is not None and not block.imu_ok):
+            return False
+        gyro_bias = self._bias.gyroscope() if block.gyro is not None else None
+        return self._rest.at_rest(block.accel, block.gyro, gyro_bias) is False
 
     def _rest_verdict(self, block):
         """The rest detector on the latest ``REST_WINDOW`` (at least a block's) samples' IMU readings."""
