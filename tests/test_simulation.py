@@ -131,6 +131,17 @@ def test_move_stays_in_the_workspace_at_the_asked_speed_and_turn_rate(rig, motio
     assert np.degrees(np.arccos(np.clip(axis[0] @ axis[-1], -1, 1))) > 30  # the rotation axis drifts
 
 
+def test_a_move_too_short_to_reach_the_inner_cube_from_a_start_near_a_face_still_stays_in_the_workspace(rig):
+    """6 mm of path from 1 mm inside a face (the inner cube is 20 mm inside): the path ends no
+    farther out than it starts."""
+    start = np.array([rig.workspace_side / 2.0 - 1e-3, 0.0, 0.0])
+    recording = simulate(SimulationSpec(seconds=30, seed=2, position=start,
+                                        motion=MotionSpec("move", speed=2e-4, turn=np.radians(0.4))))
+    assert np.all(np.abs(recording.truth_position) <= rig.workspace_side / 2.0)
+    length = np.sum(np.linalg.norm(np.diff(recording.truth_position, axis=0), axis=1))
+    assert length == pytest.approx(6e-3, rel=0.05)
+
+
 @pytest.mark.parametrize("motion", [MOVES[0], MotionSpec("drift", 1e-3, np.radians(10.0)), MotionSpec("static")])
 def test_noise_free_gyro_integrates_to_the_truth_orientation(rig, motion):
     """Trapezoid integration of the gyro, R ← R exp(ω̄ dt), stays on the truth (0.005° after 10 s)."""

@@ -263,7 +263,8 @@ def _waypoints(position0, speed, duration, rig, rng):
 
     Every segment but the last goes toward a random point of the inner cube (``MOVE_MARGIN`` inside
     the faces), at least ``MOVE_MIN_SEGMENT`` away; the last has exactly the remaining length, so the
-    path is speed · duration long, and its end is redrawn until it is inside the inner cube.
+    path is speed · duration long, and its end is redrawn until it is inside the inner cube, or (a
+    path too short to get there from a start near a face) no farther outside it than its start.
     """
     half = rig.workspace_side / 2.0 - MOVE_MARGIN
     if half <= 0:
@@ -283,7 +284,7 @@ def _waypoints(position0, speed, duration, rig, rng):
         last = rest <= 2.0 * MOVE_MIN_SEGMENT
         length = rest if last else min(distance, rest - MOVE_MIN_SEGMENT)
         end = here + length * (target - here) / distance
-        if last and np.any(np.abs(end) > half):
+        if last and np.any(np.abs(end) > np.maximum(half, np.abs(here))):
             continue  # (an earlier segment ends on the way to an inner point, inside the workspace)
         points.append(end)
         times.append(length / speed)
