@@ -84,7 +84,7 @@ def run_one(rig, make, speed_mm_s, run, seconds):
                           rig_seed=run, errors="realistic", field_model="cylinder",
                           motion=MotionSpec("move", speed=speed_mm_s * 1e-3, turn=np.radians(turn_rate(speed_mm_s))))
     recording = simulate(spec, rig)
-    estimator = ContinuityChecked(make(rig, recording.epm_moment), rig.robot)
+    estimator = ContinuityChecked(make(rig, recording.epm_moment), rig)
     start = time.process_time()
     estimates = [e for s in recording.samples() if (e := estimator.push(s)) is not None]
     rtf = (time.process_time() - start) / seconds

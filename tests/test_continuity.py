@@ -77,3 +77,33 @@ def test_a_mis_registered_single_epm_never_gives_an_ok_pose_far_off(rig, method)
     errors = np.array([np.linalg.norm(e.position - recording.truth_position[-1]) for e in ok])
     assert len(ok) > len(estimates) // 2
     assert errors.max() < 5e-3, errors.max()
+
+
+def test_time_the_imu_saw_at_rest_counts_at_the_robots_rest_speed(rig):
+    """89 mm in 2 s is within 50 mm/s, but not for a sensor the IMU saw standing still."""
+    gate = ContinuityGate(rig.robot)
+    gate.judge(estimate(0.0, [0, 0, 0]))
+    gate.note_rest(2.0)
+    jumped = gate.judge(estimate(2.0, [89, 0, 0]))
+    assert jumped.quality == POOR_FIT and "at rest by the IMU" in jumped.reason
+    # a slow drift (1 mm/s, under rig.robot.rest_speed) the rest test cannot see stays ok
+    gate.note_rest(2.0)
+    assert gate.judge(estimate(4.0, [4, 0, 0])).quality == OK
+    gate.note_rest(1.0)  # once ok, the reference is new and the time at rest starts again
+    assert gate.judge(estimate(5.0, [5, 0, 0])).quality == OK
+
+
+@pytest.mark.parametrize("n_epms", [1, 2])
+def test_a_mis_registered_arm_cannot_drag_the_batch_chain_of_a_sensor_at_rest(rig, n_epms):
+    """Arm 1 reports 100 mm off for samples 113..179 of a static 4 s recording (blocks 6..8 wholly,
+    and block 5's last 7 samples, which the EPM-jump screen drops): the IMU says the sensor stood
+    still, so the chain's poses stay put, the wholly wrong blocks are not ok and no ok pose is off."""
+    rig = rig.assuming_errors("none")
+    recording = simulate(SimulationSpec(n_epms=n_epms, seconds=4, seed=22))
+    recording = with_shifted_arm(recording, 113, 180, np.array([0.06, 0.0, 0.08]))
+    estimates = batch_refine(recording, rig).estimates
+    ok = np.array([e.ok for e in estimates])
+    assert not ok[6:9].any()
+    assert ok.sum() >= 6
+    errors = [np.linalg.norm(e.position - recording.truth_position[-1]) for e, good in zip(estimates, ok) if good]
+    assert max(errors) < 1e-3

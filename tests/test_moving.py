@@ -11,7 +11,7 @@ import pytest
 from magfg.estimators.batch import batch_refine
 from magfg.estimators.blocks import blocks_of
 from magfg.estimators.initializer import GlobalInitializer, InitResult
-from magfg.estimators.motion import in_block_offsets, moving_block_factor, resolve_motion_model, sample_poses
+from magfg.estimators.motion import RestClock, in_block_offsets, moving_block_factor, resolve_motion_model, sample_poses
 from magfg.estimators.smoother import FixedLagLocalizer, SmootherSettings
 from magfg.sim.sensor_motion import MotionSpec
 from magfg.sim.simulator import SimulationSpec, simulate
@@ -182,3 +182,14 @@ def test_the_smoother_finds_a_moving_sensor_with_no_prior(rig):
     t, errors = np.array(ok).T
     assert t[0] < 5.0  # s of data to the first ok estimate (a static window search found none in 30 s)
     assert np.median(errors) < 5e-3
+
+
+def test_the_rest_clock_counts_a_static_sensor_and_not_a_turning_one(rig):
+    static = simulate(SimulationSpec(seconds=4.0, seed=8, errors="realistic"))
+    turning = moving_recording(8, 0.001, 2.0, seconds=4.0)
+    counted = {}
+    for name, recording in (("static", static), ("turning", turning)):
+        clock = RestClock(rig.imu, rig.rate)
+        counted[name] = sum(clock.push(s) for s in recording.samples())
+    assert counted["static"] >= 3.6 - 1e-9  # the windows of 0.4 s, one false alarm allowed (1 in 500 expected)
+    assert counted["turning"] == 0.0

@@ -52,7 +52,7 @@ def localize(recording, method, block, lag=None, static=False, progress=True, ri
     if self_calibrate:
         settings = SmootherSettings(self_calibrate=True)
         estimator = ContinuityChecked(FixedLagLocalizer(rig, recording.epm_moment, block=block, lag=lag,
-                                                        settings=settings), rig.robot)
+                                                        settings=settings), rig)
     else:
         estimator = make_online_estimator(method, rig, recording.epm_moment, block=block, lag=lag)
     estimates = run_online(estimator, recording, progress=progress)

@@ -118,6 +118,7 @@ class RobotLimits:
     max_speed: float  # m/s
     max_angular_speed: float  # rad/s
     max_acceleration: float = 0.1  # m/s²: what the accelerometer may read beside gravity while it moves
+    rest_speed: float = 0.002  # m/s: the fastest steady drift the IMU's rest test cannot tell from rest
 
 
 @dataclass(frozen=True)

@@ -32,6 +32,7 @@ from magfg.core.estimate import Estimate
 from magfg.core.sample import SampleAccount
 from magfg.estimators.blocks import blocks_of, merge_blocks
 from magfg.estimators.initializer import GlobalInitializer
+from magfg.estimators.motion import REST_PROCESS_NOISE_SCALE, RestDetector, block_at_rest
 from magfg.estimators.noise import graph_noise, rig_error_covariance, rig_error_terms
 from magfg.estimators.quality import MAX_REDUCED_CHI2, ContinuityGate, QualityGate, assess_estimate, inflated
 from magfg.estimators.solve import StackedBlocks, levenberg_marquardt, pose_arrays
@@ -40,6 +41,8 @@ from magfg.estimators.solve import StackedBlocks, levenberg_marquardt, pose_arra
 # which changes over about a second; the variogram is fitted beyond that, up to this span.
 VARIOGRAM_LAGS = (2.0, 20.0)  # s
 MISFIT_REDUCED_CHI2 = MAX_REDUCED_CHI2  # a block the chain fits worse than this is left out of it
+MISFIT_ROUNDS = 8  # solves that each leave out the worst misfits: those within this factor of the worst χ²/dof
+MISFIT_ROUND_SPREAD = 10.0
 _HALF_NORMAL_MEDIAN = 0.4549  # median of χ²(1): median(d²) = 0.4549 σ² for Gaussian d
 _MIN_PAIRS = 10  # pairs of usable poses a lag needs to enter the variogram
 
@@ -187,15 +190,16 @@ def motion_density(rotation, position, information, t, usable=None, fallback=Non
     return MotionDensity(*densities)
 
 
-def _chain(stack, keys, blocks, rotation, position, density):
-    """LM over the pose chain from per-block poses; returns the SolveResult."""
+def _chain(stack, keys, blocks, rotation, position, density, at_rest, rest_density):
+    """LM over the pose chain from per-block poses; returns the SolveResult. Two consecutive blocks
+    that the IMU saw at rest (``at_rest`` (B,)) are joined with ``rest_density``, as in the smoother."""
     between = gtsam.NonlinearFactorGraph()
     values = gtsam.Values()
     for i, key in enumerate(keys):
         values.insert(key, gtsam.Pose3(gtsam.Rot3(rotation[i]), position[i]))
         if i:
-            between.add(gtsam.BetweenFactorPose3(keys[i - 1], key, gtsam.Pose3(),
-                                                 density.noise(blocks[i].t - blocks[i - 1].t)))
+            joint = rest_density if at_rest[i - 1] and at_rest[i] else density
+            between.add(gtsam.BetweenFactorPose3(keys[i - 1], key, gtsam.Pose3(), joint.noise(blocks[i].t - blocks[i - 1].t)))
     stack.extra = between
     return levenberg_marquardt(stack, values)
 
@@ -205,15 +209,28 @@ def _without_misfits(stack, solved, keys):
     poses, a motion the motion model does not allow), so that they do not pull their neighbours,
     and solve again; their poses are then the motion model's. (With the rig errors in the noise
     model, a block the chain misfits is wrong data or wrong motion even when some pose of its own
-    fits it: a frozen arm report near the EPMs' true states can.)"""
-    rotation, position = pose_arrays(solved.values, keys)
-    chi2, _, _ = stack.normal_equations(rotation, position)
+    fits it: a frozen arm report near the EPMs' true states can.) The worst misfits go first, round
+    by round: wrong blocks that pull a stiff chain (a sensor at rest) make their neighbours misfit too."""
     dof = np.maximum(stack.rows - 6, 1)
-    unexplained = np.flatnonzero(chi2 / dof > MISFIT_REDUCED_CHI2)
-    if not len(unexplained) or len(unexplained) == len(keys):
-        return solved
-    stack.active[unexplained] = False
-    return levenberg_marquardt(stack, solved.values)
+    for _ in range(MISFIT_ROUNDS):
+        rotation, position = pose_arrays(solved.values, keys)
+        chi2, _, _ = stack.normal_equations(rotation, position)
+        reduced = chi2 / dof
+        misfit = stack.active & (reduced > MISFIT_REDUCED_CHI2)
+        if not misfit.any():
+            break
+        worst = misfit & (reduced >= reduced[misfit].max() / MISFIT_ROUND_SPREAD)
+        if not np.any(stack.active & ~worst):
+            break  # the chain explains no block: left as it is (its estimates are judged on their own fit)
+        stack.active[worst] = False
+        solved = levenberg_marquardt(stack, solved.values)
+    # blocks left out while the chain was still pulled, that fit it now, come back
+    chi2, _, _ = stack.normal_equations(*pose_arrays(solved.values, keys))
+    fitting = ~stack.active & (chi2 / dof <= MISFIT_REDUCED_CHI2)
+    if fitting.any():
+        stack.active[fitting] = True
+        solved = levenberg_marquardt(stack, solved.values)
+    return solved
 
 
 def batch_refine(recording, rig, block=None, static=False, init_window=4.0, track_window=4.0, covariances=True,
@@ -242,6 +259,8 @@ def batch_refine(recording, rig, block=None, static=False, init_window=4.0, trac
     if not init.ok:
         raise ValueError(f"no pose fix anywhere in the recording: {init.reason}")
     keys = [gtsam.symbol("x", 0 if static else i) for i in range(len(blocks))]
+    detector = RestDetector(rig.imu)
+    at_rest = np.array([bool(block_at_rest(detector, b)) for b in blocks])  # by the IMU's rest test
     noise = graph_noise(rig)
     stack = StackedBlocks(blocks, keys, recording.epm_moment, noise, rig.up_world, field_model=rig.field_model)
     density = None
@@ -263,13 +282,26 @@ def batch_refine(recording, rig, block=None, static=False, init_window=4.0, trac
         ends = np.append(first[1:] - 1, len(blocks) - 1)
         density = motion_density(R, p, H, np.array([blocks[i].t for i in ends]), alone,
                                  MotionDensity(noise.rotation_per_sqrt_second, noise.position_per_sqrt_second))
-        solved = _chain(stack, keys, blocks, rotation, position, density)
+        rest = np.sqrt(REST_PROCESS_NOISE_SCALE)
+        rest_density = MotionDensity(rest * noise.rotation_per_sqrt_second, rest * noise.position_per_sqrt_second)
+        solved = _chain(stack, keys, blocks, rotation, position, density, at_rest, rest_density)
         solved = _without_misfits(stack, solved, keys)
     estimates = _checked_estimates(stack, solved, blocks, keys, static, covariances, gate, noise)
-    continuity = ContinuityGate(rig.robot)
-    estimates = [continuity.judge(e) for e in estimates]
+    estimates = _continuity_checked(estimates, blocks, at_rest, rig)
     sigmas = None if density is None else np.array([density.rotation, density.position])
     return BatchResult(estimates, account, init, count, solved.iterations, solved.error, sigmas)
+
+
+def _continuity_checked(estimates, blocks, at_rest, rig):
+    """The estimates through the robot's ``ContinuityGate`` in time order, each block the IMU's rest
+    test called at rest (``at_rest`` (B,)) counted at the robot's rest speed."""
+    continuity = ContinuityGate(rig.robot)
+    checked = []
+    for estimate, block, rest in zip(estimates, blocks, at_rest):
+        if rest:
+            continuity.note_rest(block.t_samples[-1] - block.t_samples[0] + 1.0 / rig.rate)
+        checked.append(continuity.judge(estimate))
+    return checked
 
 
 def _checked_estimates(stack, solved, blocks, keys, static, covariances, gate, noise):

@@ -38,6 +38,7 @@ MOTION_MODELS = ("auto", "imu", "constant_velocity", "random_walk")
 REST_QUANTILE = 0.999  # of both rest tests
 REST_WINDOW = 20  # samples (0.4 s at 50 Hz) the rest tests look at
 REST_GYRO_BIAS_SIGMA = np.radians(0.05)  # rad/s: what remains of the gyro bias once estimated
+REST_PROCESS_NOISE_SCALE = 1e-4  # × the random walk's variance between two keys (blocks) at rest
 
 
 def resolve_motion_model(name, has_gyro, block_samples):
@@ -173,3 +174,37 @@ class RestDetector:
         bias_sigma = REST_GYRO_BIAS_SIGMA if bias_known else self.gyro_bias_sigma
         variance = self.gyro_noise ** 2 / n + bias_sigma ** 2
         return bool(np.sum((np.mean(gyro, axis=0) - bias) ** 2) / variance <= self._gyro_threshold)
+
+
+def block_at_rest(detector, block, gyro_bias=None):
+    """The rest test (a ``RestDetector``) on one block's own IMU readings: True, False, or None when
+    they cannot tell (no readings, or an accelerometer or gyro reading left out)."""
+    if block.accel is None or block.accel_count < block.received or (block.gyro is not None and not block.imu_ok):
+        return None
+    return detector.at_rest(block.accel, block.gyro, None if block.gyro is None else gyro_bias)
+
+
+class RestClock:
+    """Seconds of a sample stream that the rest test calls at rest, one window of ``REST_WINDOW``
+    samples at a time (for ``magfg.estimators.quality.ContinuityGate.note_rest``). A window with
+    an unusable reading (saturated, not finite) counts as moving; the gyro bias is taken as
+    unknown (its turn-on spread allowed)."""
+
+    def __init__(self, imu, rate):
+        self.detector = RestDetector(imu)
+        self.window_seconds = REST_WINDOW / float(rate)
+        self._accel, self._gyro, self._usable = [], [], True
+
+    def push(self, sample):
+        """The seconds at rest that ``sample`` completes: a window's duration, or 0."""
+        accel = np.asarray(sample.accel, dtype=float)
+        self._usable &= not sample.accel_saturated and bool(np.all(np.isfinite(accel)))
+        self._accel.append(accel)
+        self._gyro.append(None if sample.gyro is None else np.asarray(sample.gyro, dtype=float))
+        if len(self._accel) < REST_WINDOW:
+            return 0.0
+        gyro = None if any(g is None for g in self._gyro) else np.array(self._gyro)
+        usable = self._usable and (gyro is None or bool(np.all(np.isfinite(gyro))))
+        rest = usable and self.detector.at_rest(np.array(self._accel), gyro) is True
+        self._accel, self._gyro, self._usable = [], [], True
+        return self.window_seconds if rest else 0.0

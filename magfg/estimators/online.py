@@ -6,6 +6,7 @@ from tqdm import tqdm
 
 from magfg.estimators.calibrated import corrected_moments
 from magfg.estimators.ekf import PaperEKF
+from magfg.estimators.motion import RestClock
 from magfg.estimators.quality import ContinuityGate
 from magfg.estimators.smoother import FixedLagLocalizer
 
@@ -13,16 +14,19 @@ ONLINE_METHODS = ("smoother", "ekf")
 
 
 class ContinuityChecked:
-    """An online estimator whose estimates also pass the robot's speed limits (``ContinuityGate``).
+    """An online estimator whose estimates also pass the robot's speed limits (``ContinuityGate``),
+    the time the IMU saw the sensor at rest (``RestClock``) counted at the robot's rest speed.
 
     Every other attribute (``account``, ``status``, …) is the wrapped estimator's.
     """
 
-    def __init__(self, estimator, robot):
+    def __init__(self, estimator, rig):
         self.estimator = estimator
-        self.continuity = ContinuityGate(robot)
+        self.continuity = ContinuityGate(rig.robot)
+        self.rest_clock = RestClock(rig.imu, rig.rate)
 
     def push(self, sample):
+        self.continuity.note_rest(self.rest_clock.push(sample))
         estimate = self.estimator.push(sample)
         return None if estimate is None else self.continuity.judge(estimate)
 
@@ -64,7 +68,7 @@ def make_online_estimator(method, rig, epm_moment, block=None, lag=None):
         raise ValueError(f"unknown method {method!r}; choose one of {ONLINE_METHODS}")
     if rig.calibration is not None:
         estimator = Calibrated(estimator, rig.calibration)
-    return ContinuityChecked(estimator, rig.robot)
+    return ContinuityChecked(estimator, rig)
 
 
 def run_online(estimator, recording, progress=True):

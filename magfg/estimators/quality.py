@@ -158,14 +158,22 @@ class ContinuityGate:
     EPM, shifting the magnet shifts the best pose by the same amount, at a perfect fit);
     the robot's own speed limits (rig.toml [robot]) can. Reach between two estimates dt
     apart: max_speed · dt + ``CONTINUITY_SIGMAS`` · their combined σ + a floor, and the
-    same for the rotation. An estimate beyond reach becomes ``poor_fit``; the reference
-    stays the last ok estimate, so a glitch does not become the new truth.
+    same for the rotation. Seconds that the IMU's rest test called at rest (``note_rest``,
+    e.g. from ``magfg.estimators.motion.RestClock``) count at the robot's ``rest_speed``
+    instead, so that a sensor the IMU saw standing still cannot drift to a wrong pose however
+    long a mis-registered arm lasts. An estimate beyond reach becomes ``poor_fit``; the
+    reference stays the last ok estimate, so a glitch does not become the new truth.
     """
 
     def __init__(self, robot):
         self.robot = robot
         self.reference = None  # the last ok estimate
         self.rejected = 0
+        self._rest_seconds = 0.0  # of the data since the reference, called at rest by the IMU
+
+    def note_rest(self, seconds):
+        """Count ``seconds`` of data since the last call that the IMU's rest test called at rest."""
+        self._rest_seconds += float(seconds)
 
     def judge(self, estimate):
         """``estimate``, marked ``poor_fit`` if it is ok but beyond the robot's reach."""
@@ -179,19 +187,24 @@ class ContinuityGate:
                 estimate.quality, estimate.reason = POOR_FIT, reason
                 return estimate
         self.reference = estimate
+        self._rest_seconds = 0.0
         return estimate
 
     def _beyond_reach(self, previous, estimate):
         dt = max(estimate.t - previous.t, 0.0)
+        resting = min(self._rest_seconds, dt)
         step = np.asarray(estimate.position) - np.asarray(previous.position)
         distance = float(np.linalg.norm(step))
         if distance > 0:
             direction = step / distance
             sigma = np.hypot(_position_sigma_along(previous, direction), _position_sigma_along(estimate, direction))
-            reach = self.robot.max_speed * dt + CONTINUITY_SIGMAS * sigma + CONTINUITY_FLOOR_POSITION
+            reach = (self.robot.max_speed * (dt - resting) + self.robot.rest_speed * resting
+                     + CONTINUITY_SIGMAS * sigma + CONTINUITY_FLOOR_POSITION)
             if distance > reach:
-                return (f"implausible motion: {1e3 * distance:.1f} mm in {dt:.2f} s since the last ok estimate "
-                        f"(the robot moves at most {1e3 * self.robot.max_speed:g} mm/s)")
+                at_rest = f", {resting:.2f} s of it at rest by the IMU" if resting else ""
+                return (f"implausible motion: {1e3 * distance:.1f} mm in {dt:.2f} s since the last ok estimate{at_rest} "
+                        f"(the robot moves at most {1e3 * self.robot.max_speed:g} mm/s, "
+                        f"{1e3 * self.robot.rest_speed:g} mm/s at rest)")
         turn = np.linalg.norm(so3_log(np.asarray(previous.rotation).T @ estimate.rotation))
         sigma = np.hypot(_rotation_sigma(previous), _rotation_sigma(estimate))
         reach = self.robot.max_angular_speed * dt + CONTINUITY_SIGMAS * sigma + CONTINUITY_FLOOR_ROTATION

@@ -41,8 +41,8 @@ import numpy as np
 
 from magfg.estimators.blocks import BlockBuilder
 from magfg.estimators.imu import bias_prior_sigmas, preintegrate, preintegration_params
-from magfg.estimators.motion import (REST_WINDOW, RestDetector, constant_velocity_factor, in_block_offsets, moving_block_factor,
-                                     resolve_motion_model)
+from magfg.estimators.motion import (REST_PROCESS_NOISE_SCALE, REST_WINDOW, RestDetector, block_at_rest, constant_velocity_factor, in_block_offsets,
+                                     moving_block_factor, resolve_motion_model)
 from factors.gtsam_factors import gravity_factor, noise_model
 from magfg.core.estimate import Estimate
 from magfg.estimators.graph_factors import block_factors
@@ -75,7 +75,7 @@ class SmootherSettings:
     acceleration_density: float = 0.005  # m/s²/√s: the constant-velocity model's velocity random walk
     start_velocity_sigma: float = 0.05  # m/s: prior on the first velocity key of a graph (the robot's max speed)
     rest_velocity_sigma: float = 1e-4  # m/s: the zero-velocity prior of a block at rest
-    rest_process_noise_scale: float = 1e-4  # × the random walk's variance between two keys at rest
+    rest_process_noise_scale: float = REST_PROCESS_NOISE_SCALE  # × the random walk's variance between two keys at rest
 
 
 def motion_noise(noise, dt, scale=1.0):
@@ -344,11 +344,7 @@ class FixedLagLocalizer:
 
     def _seen_moving(self, block):
         """Whether the block's own IMU readings say the sensor moved (how the search models its window)."""
-        if self.motion_model == "random_walk" or block.accel is None or block.accel_count < block.received \
-                or (block.gyro is not None and not block.imu_ok):
-            return False
-        gyro_bias = self._bias.gyroscope() if block.gyro is not None else None
-        return self._rest.at_rest(block.accel, block.gyro, gyro_bias) is False
+        return self.motion_model != "random_walk" and block_at_rest(self._rest, block, self._bias.gyroscope()) is False
 
     def _rest_verdict(self, block):
         """The rest detector on the latest ``REST_WINDOW`` (at least a block's) samples' IMU readings."""
