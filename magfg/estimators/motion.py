@@ -155,6 +155,7 @@ class RestDetector:
         self.gyro_bias_sigma = imu.gyro_turn_on_bias / np.sqrt(3.0)
         self.quantile = quantile
         self._gyro_threshold = chi2.ppf(quantile, 3)
+        self._scatter_thresholds = {}  # samples n: the accelerometer test's χ²(3(n − 1)) quantile
 
     def at_rest(self, accel, gyro=None, gyro_bias=None, bias_known=False):
         """True when both tests pass on the readings accel (n, 3) m/s² and gyro (n, 3) rad/s (sensor
@@ -166,7 +167,9 @@ class RestDetector:
             return None
         n = len(accel)
         scatter = np.sum((accel - accel.mean(axis=0)) ** 2) / self.accel_noise ** 2
-        if scatter > chi2.ppf(self.quantile, 3 * (n - 1)):
+        if n not in self._scatter_thresholds:
+            self._scatter_thresholds[n] = chi2.ppf(self.quantile, 3 * (n - 1))
+        if scatter > self._scatter_thresholds[n]:
             return False
         if gyro is None:
             return True
