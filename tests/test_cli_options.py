@@ -221,5 +221,5 @@ def test_study_runs_with_a_fresh_sequential_cache(tmp_path, capsys):
                  "--backend", "sequential", "--jobs", "1", "--fresh", "--no-progress", "--out", str(out)]) == 0
     summary = json.loads((out / "summary.json").read_text())
     assert summary["params"]["grid"] == 3 and summary["params"]["seed"] == 2
-    assert list((out / "cache").glob("*.pkl"))  # --fresh recomputes and still writes the cache
+    assert list((out / "cache").glob("*.npz"))  # --fresh recomputes and still writes the cache
     assert "wrote" in capsys.readouterr().out

@@ -3,13 +3,14 @@
 Each study writes summary.json, PNG figures and report.md (the paper's numbers beside
 ours) into --out; ``all`` writes each study into DIR/<study> and an index DIR/report.md.
 Chunk results are cached under DIR/cache, so a rerun or an interrupted run is cheap.
+``sweep`` runs one study over a grid of parameters (``magfg.studies.sweep``).
 """
 
 import dataclasses
 import time
 
 from magfg.commands.arguments import add_rig_option, output_folder, refuse_inapplicable, rig_from_args
-from magfg.studies import conditioning, motion, observability, observer, observer10k
+from magfg.studies import conditioning, motion, observability, observer, observer10k, sweep
 from magfg.studies.parallel import BACKENDS, Execution
 from magfg.studies.report import comparison_table
 
@@ -77,6 +78,13 @@ def configure(parser):
                              description="Every study, each into OUT/<study>, and an index OUT/report.md.")
     _common(command)
     command.set_defaults(study_names=list(STUDIES))
+    command = sub.add_parser("sweep", help=sweep.HELP, description=sweep.HELP)
+    _common(command)
+    command.add_argument("--study", required=True, choices=list(sweep.SWEEPABLE), help="the study run at each point")
+    command.add_argument("--grid", nargs="+", required=True, metavar="AXIS=V1,V2",
+                         help="axes of the grid: a Params field of the study or m / n (e.g. m=1,2,3 n=1,5,10,20 "
+                              "errors=none,realistic); one value fixes a field (smoother_poses=0)")
+    command.set_defaults(study_names=None)
 
 
 def params_for(module, args, rig):
@@ -104,9 +112,25 @@ def execution_for(args, out):
                      progress=not args.no_progress)
 
 
+def run_sweep(args, out, rig):
+    """magfg study sweep: the grid's points over the backend; sweep.csv, sweep.md, sweep.png in OUT."""
+    module = sweep.SWEEPABLE[args.study].module
+    base = module.QUICK if args.quick else module.Params()
+    if args.seed is not None:
+        base = dataclasses.replace(base, seed=args.seed)
+    grid = sweep.parse_grid(base, args.grid)
+    start = time.perf_counter()
+    rows = sweep.run(args.study, base, grid, out, execution_for(args, out), rig)
+    print(f"magfg study sweep: {len(sweep.grid_points(grid))} points of {args.study}, {len(rows)} rows, "
+          f"{time.perf_counter() - start:.1f} s, wrote {out / 'sweep.md'}")
+    return 0
+
+
 def run(args):
     out_root = check_args(args)
     rig = rig_from_args(args)
+    if args.study_names is None:
+        return run_sweep(args, out_root, rig)
     single = len(args.study_names) == 1
     execution = execution_for(args, out_root)
     index = ["# magfg paper studies", ""]
