@@ -15,9 +15,11 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from hypothesis.extra import numpy as hnp
 
+from magfg import cli
 from magfg.cli import main
+from magfg.commands import study as study_command
 from magfg.studies import conditioning, motion, observer, observer10k
-from magfg.studies.parallel import CacheError, decode, encode, load, _store
+from magfg.studies.parallel import CacheError, Execution, decode, encode, load, _store
 from magfg.studies.runs import Traces
 
 
@@ -58,20 +60,35 @@ def test_any_plain_result_round_trips_exactly(tmp_path_factory, value):
     assert same(round_trip(value, tmp_path_factory.mktemp("codec")), value)
 
 
-def test_every_studys_chunk_result_round_trips_exactly(rig, tmp_path):
-    results = {
-        "observer10k": observer10k._chunk(rig, poses=3, iterations=160, n_epms=2, block=5, seed=[0, 1], errors="realistic",
-                                          variant="upright sensors (true R = I)"),
-        "conditioning": conditioning._task(rig, m=2, model="path", draw=0, seed=0, grid=3, n_values=(2, 5)),
-        "observer": observer._ekf_cell(rig, m=1, n=5, poses=3, blocks=20, seed=0, errors="none"),
-        "motion": motion._ekf_case(rig, motion=motion.MotionSpec(), poses=2, iterations=10, n_epms=2, block=5, seed=0,
-                                   errors="none", motion_start=0.0),
-    }
-    assert isinstance(results["observer10k"]["traces"], Traces)
-    for name, result in results.items():
-        back = round_trip(result, tmp_path)
-        assert same(back, result), name
-        assert not same(back, {"other": 1}) and not same(round_trip([1.0], tmp_path), [1])  # ``same`` can fail
+class _Captured(Exception):
+    pass
+
+
+def first_chunk(monkeypatch, module, params, rig, tmp_path):
+    """The function and first task a study hands to ``run_chunks`` (the study stops there)."""
+    seen = []
+
+    def capture(function, tasks, execution, desc):
+        seen.append((function, list(tasks)[0]))
+        raise _Captured
+
+    monkeypatch.setattr(module, "run_chunks", capture)
+    with pytest.raises(_Captured):
+        module.run(params, tmp_path / module.__name__, Execution(jobs=1, backend="sequential", progress=False), rig)
+    return seen[0]
+
+
+@pytest.mark.parametrize("module, sizes", [
+    (observer10k, dict(poses=4, chunk=4, iterations=160, errors="realistic")),
+    (conditioning, dict(grid=3, n_values=(2, 5))),
+    (observer, dict(poses=3, m_values=(1,), n_values=(5,), budget=20)),
+    (motion, dict(poses=2))])
+def test_every_studys_chunk_result_round_trips_exactly(monkeypatch, rig, tmp_path, module, sizes):
+    function, task = first_chunk(monkeypatch, module, dataclasses.replace(module.QUICK, **sizes), rig, tmp_path)
+    result = function(**task)
+    back = round_trip(result, tmp_path)
+    assert same(back, result)
+    assert not same(back, {"other": 1}) and not same(round_trip([1.0], tmp_path), [1])  # ``same`` can fail
 
 
 @pytest.mark.parametrize("value, problem", [
@@ -110,7 +127,7 @@ def test_a_pickle_in_the_cache_is_refused_without_running_it(tmp_path):
         load(entry)
 
 
-def test_a_killed_study_resumes_from_its_cache_and_ends_as_an_uninterrupted_one(rig, tmp_path):
+def test_a_killed_study_resumes_from_its_cache_and_ends_as_an_uninterrupted_one(monkeypatch, tmp_path):
     args = ["study", "observer10k", "--quick", "--poses", "8", "--chunk", "2", "--iterations", "160", "--diagnostics", "0",
             "--backend", "sequential", "--jobs", "1", "--no-progress"]  # 4 chunks
     out = tmp_path / "interrupted"
@@ -130,8 +147,23 @@ def test_a_killed_study_resumes_from_its_cache_and_ends_as_an_uninterrupted_one(
     after = {p.name: p.stat().st_mtime_ns for p in cache.glob("*.npz")}
     assert len(after) == 4 and all(after[name] == mtime for name, mtime in before.items())  # cached chunks reused
     # Every entry, cached before the kill or after, is the chunk an uninterrupted run computes.
-    params = observer10k.Params(poses=8, chunk=2, iterations=160, diagnostics=0)
-    assert json.loads((out / "summary.json").read_text())["params"] == json.loads(json.dumps(dataclasses.asdict(params)))
+    function, tasks = chunks_of(monkeypatch, observer10k, [*args, "--no-cache", "--out", str(tmp_path / "tasks")])
     entries = [load(path) for path in cache.glob("*.npz")]
-    for task in observer10k._tasks(rig, params, params.poses, params.iterations):
-        assert any(same(entry, observer10k._chunk(**task)) for entry in entries), task["seed"]
+    assert len(tasks) == len(entries)
+    for task in tasks:
+        assert any(same(entry, function(**task)) for entry in entries), task
+
+
+def chunks_of(monkeypatch, module, argv):
+    """The function and all tasks of a study's (only) ``run_chunks`` call in ``magfg`` with ``argv``."""
+    seen = []
+
+    def capture(function, tasks, execution, desc):
+        seen.append((function, list(tasks)))
+        raise _Captured
+
+    monkeypatch.setattr(module, "run_chunks", capture)
+    with pytest.raises(_Captured):
+        study_command.run(cli.build_parser("study").parse_args(argv))
+    assert len(seen) == 1
+    return seen[0]
