@@ -17,7 +17,7 @@ from magfg.studies import observer
 from magfg.studies.parallel import Execution
 
 QUICK = ["--quick", "--no-progress"]
-OBSERVER10K = ["study", "observer10k", *QUICK, "--chunk", "10"]  # 12 chunks with diagnostics: long enough to kill into
+OBSERVER10K = ["study", "observer10k", *QUICK, "--poses", "40", "--chunk", "10", "--diagnostics", "20"]  # 8 chunks in all
 PATIENCE = 600.0  # s: generous, for a loaded machine; nothing here is timed
 
 
