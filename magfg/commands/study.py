@@ -10,9 +10,10 @@ import dataclasses
 import time
 
 from magfg.commands.arguments import add_rig_option, output_folder, refuse_inapplicable, rig_from_args
-from magfg.studies import conditioning, motion, observability, observer, observer10k, sweep
+from magfg.studies import conditioning, motion, observability, observer, observer10k
 from magfg.studies.parallel import BACKENDS, Execution
 from magfg.studies.report import comparison_table
+from magfg.studies.sweep import HELP as SWEEP_HELP, SWEEPABLE, grid_points, parse_grid, run as run_grid
 
 STUDIES = {
     "observability": observability,
@@ -78,9 +79,9 @@ def configure(parser):
                              description="Every study, each into OUT/<study>, and an index OUT/report.md.")
     _common(command)
     command.set_defaults(study_names=list(STUDIES))
-    command = sub.add_parser("sweep", help=sweep.HELP, description=sweep.HELP)
+    command = sub.add_parser("sweep", help=SWEEP_HELP, description=SWEEP_HELP)
     _common(command)
-    command.add_argument("--study", required=True, choices=list(sweep.SWEEPABLE), help="the study run at each point")
+    command.add_argument("--study", required=True, choices=list(SWEEPABLE), help="the study run at each point")
     command.add_argument("--grid", nargs="+", required=True, metavar="AXIS=V1,V2",
                          help="axes of the grid: a Params field of the study or m / n (e.g. m=1,2,3 n=1,5,10,20 "
                               "errors=none,realistic); one value fixes a field (smoother_poses=0)")
@@ -114,14 +115,14 @@ def execution_for(args, out):
 
 def run_sweep(args, out, rig):
     """magfg study sweep: the grid's points over the backend; sweep.csv, sweep.md, sweep.png in OUT."""
-    module = sweep.SWEEPABLE[args.study].module
+    module = SWEEPABLE[args.study].module
     base = module.QUICK if args.quick else module.Params()
     if args.seed is not None:
         base = dataclasses.replace(base, seed=args.seed)
-    grid = sweep.parse_grid(base, args.grid)
+    grid = parse_grid(base, args.grid)
     start = time.perf_counter()
-    rows = sweep.run(args.study, base, grid, out, execution_for(args, out), rig)
-    print(f"magfg study sweep: {len(sweep.grid_points(grid))} points of {args.study}, {len(rows)} rows, "
+    rows = run_grid(args.study, base, grid, out, execution_for(args, out), rig)
+    print(f"magfg study sweep: {len(grid_points(grid))} points of {args.study}, {len(rows)} rows, "
           f"{time.perf_counter() - start:.1f} s, wrote {out / 'sweep.md'}")
     return 0
 
