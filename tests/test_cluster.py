@@ -29,9 +29,9 @@ def cluster():
 
 
 def summary(out):
-    """summary.json without its wall times (the only fields that may differ between runs)."""
+    """summary.json without its timing fields (keys that name seconds: the only ones that may differ)."""
     def strip(value):
-        return {k: strip(v) for k, v in value.items() if not k.startswith("seconds")} if isinstance(value, dict) else value
+        return {k: strip(v) for k, v in value.items() if "seconds" not in k} if isinstance(value, dict) else value
     return strip(json.loads((out / "summary.json").read_text()))
 
 

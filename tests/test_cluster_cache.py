@@ -40,6 +40,11 @@ def same(a, b):
     return a == b
 
 
+def untimed(value):
+    """``value`` without its timing fields (dict keys that name seconds): all that may differ between two runs."""
+    return {k: untimed(v) for k, v in value.items() if "seconds" not in k} if isinstance(value, dict) else value
+
+
 def round_trip(value, tmp_path):
     path = tmp_path / "entry.npz"
     _store(path, encode(value))
@@ -151,7 +156,7 @@ def test_a_killed_study_resumes_from_its_cache_and_ends_as_an_uninterrupted_one(
     entries = [load(path) for path in cache.glob("*.npz")]
     assert len(tasks) == len(entries)
     for task in tasks:
-        assert any(same(entry, function(**task)) for entry in entries), task
+        assert any(same(untimed(entry), untimed(function(**task))) for entry in entries), task
 
 
 def chunks_of(monkeypatch, module, argv):
