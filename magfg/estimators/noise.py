@@ -16,11 +16,8 @@ from dataclasses import dataclass, fields, replace
 
 import numpy as np
 
-from factors.dipole import summed_field_world
-from factors.lie import hat
-from factors.models import field_in_sensor, gravity_direction
-
-_TILT_STEP = 1e-4  # rad, central difference of the field with respect to an EPM's axis tilt
+from factors.models import gravity_direction
+from magfg.estimators.rig_sensitivity import rig_error_rows
 
 
 @dataclass(frozen=True)
@@ -99,46 +96,6 @@ def _considered_errors(rig, relative):
     return replace(budget, **{f.name: scale * getattr(budget, f.name) for f in fields(budget) if f.name != "name"})
 
 
-def _cross(a, b):
-    """a × b over the last axis (np.cross's checks cost more than the product on small arrays)."""
-    return np.stack([a[..., 1] * b[..., 2] - a[..., 2] * b[..., 1], a[..., 2] * b[..., 0] - a[..., 0] * b[..., 2],
-                     a[..., 0] * b[..., 1] - a[..., 1] * b[..., 0]], axis=-1)
-
-
-def _perpendiculars(axis):
-    """Two unit vectors (..., 3) perpendicular to each unit ``axis`` (..., 3) and to each other."""
-    helper = np.where(np.abs(axis[..., :1]) < 0.9, [1.0, 0.0, 0.0], [0.0, 1.0, 0.0])
-    first = _cross(axis, helper)
-    first /= np.linalg.norm(first, axis=-1, keepdims=True)
-    return first, _cross(axis, first)
-
-
-def _rig_error_jacobian(field_model, rotation, position, block, epm_moment):
-    """The sensor-frame field's pose Jacobian (k, 3, 6) and its derivatives (k, 3, P) with respect
-    to the rig's field errors, in the order of ``rig_error_sigmas``: per EPM position offset (3),
-    moment scale (1), axis tilt (2, central differences); Hall gain, misalignment and offset per axis.
-    One call of ``field_model`` evaluates each EPM alone at its nominal and four tilted axes."""
-    axis = block.epm_axis
-    turned = [axis]
-    for direction in _perpendiculars(axis):
-        turned += [np.cos(_TILT_STEP) * axis + sign * np.sin(_TILT_STEP) * direction for sign in (1.0, -1.0)]
-    variants = np.stack(turned, axis=2)[..., None, :]  # (k, m, 5, 1, 3): each EPM alone
-    epm_position = np.broadcast_to(block.epm_position[:, :, None, None, :], variants.shape)
-    field, gradient = field_model(position, epm_position, variants, epm_moment[:, None, None])  # (k, m, 5, 3[, 3])
-    field_sensor = field @ rotation  # Rᵀ B, (k, m, 5, 3)
-    k, m = field.shape[:2]
-    d_offset = -np.einsum("ji,kmjl->kmil", rotation, gradient[:, :, 0])  # B_j(p − δ): the field moves with the magnet
-    d_tilt = (field_sensor[:, :, 1::2] - field_sensor[:, :, 2::2]) / (2.0 * _TILT_STEP)  # (k, m, 2, 3)
-    per_epm = np.concatenate([d_offset, field_sensor[:, :, 0, :, None], d_tilt.transpose(0, 1, 3, 2)], axis=-1)
-    total = field_sensor[:, :, 0].sum(axis=1)
-    # Per Hall axis c: gain (B_c e_c), misalignment (e_c × B: columns of −[B]×), offset (e_c).
-    hall = np.stack([total[:, :, None] * np.eye(3), -hat(total), np.broadcast_to(np.eye(3), (k, 3, 3))],
-                    axis=-1).reshape(k, 3, 9)
-    summed = (field[:, :, 0].sum(axis=1), gradient[:, :, 0].sum(axis=1))
-    _, J_pose = field_in_sensor(rotation, position, None, None, None, lambda *_: summed)
-    return J_pose, np.concatenate([per_epm.transpose(0, 2, 1, 3).reshape(k, 3, 6 * m), hall], axis=-1)
-
-
 def rig_error_sigmas(budget, n_epms):
     """σ (P,) of the rig errors ``rig_error_terms`` considers, from an ``ErrorBudget``: per EPM
     position offset (3, m), moment scale (1), axis tilt (2, rad); per Hall axis gain, misalignment
@@ -148,19 +105,17 @@ def rig_error_sigmas(budget, n_epms):
     return np.array(epm * n_epms + hall + [budget.accel_bias] * 3)
 
 
-def rig_error_terms(noise, rotation, position, block, epm_moment, up_world, field_model=summed_field_world):
+def rig_error_terms(noise, rotation, position, block, epm_moment, up_world):
     """(H (6, 6), G (6, P)) of ``block`` (a ``magfg.estimators.blocks.Block``) at a pose: its field
     and gravity rows' information Jᵀ W J and their cross term Jᵀ W J_θ with the P rig errors of
-    ``rig_error_sigmas``. Sums over blocks give those of their union (``rig_error_covariance``).
-
-    The sensitivities are a σ, not a mean: the point dipole (``field_model``'s default, a few %
-    from the exact cylinder and far cheaper) is accurate enough for them.
+    ``rig_error_sigmas`` (field rows: ``magfg.estimators.rig_sensitivity``). Sums over blocks give
+    those of their union (``rig_error_covariance``).
     """
     count = 6 * len(epm_moment) + 12  # the length of rig_error_sigmas
     H, G = np.zeros((6, 6)), np.zeros((6, count))
     rotation, position = np.asarray(rotation, dtype=float), np.asarray(position, dtype=float)
     if block.n_configurations:
-        J_pose, J_errors = _rig_error_jacobian(field_model, rotation, position, block, np.asarray(epm_moment, dtype=float))
+        J_pose, J_errors = rig_error_rows(rotation, position, block.epm_position, block.epm_axis, epm_moment)
         weight = 1.0 / noise.field_sigmas(block.mag)
         A = (J_pose * weight[..., None]).reshape(-1, 6)
         H += A.T @ A

@@ -1,0 +1,98 @@
+"""How the sensor-frame field of a block moves with its pose and with the rig's unknown errors.
+
+``rig_error_rows(R, p, epm_position, epm_axis, epm_moment)`` gives, for k EPM configurations at
+one sensor pose (R world from sensor, p m world), the pose Jacobian (k, 3, 6) of Rᵀ Σ_j B_j(p)
+(right perturbation [ω, v], as ``factors.models``) and its derivatives (k, 3, 6m + 9) with
+respect to the rig's errors, in the order of ``magfg.estimators.noise.rig_error_sigmas``:
+
+- per EPM j: its position offset (3, world: the magnet sits at the reported centre + δ, so
+  the field moves with it, −Rᵀ∇B_j), its moment scale (Rᵀ B_j), and two tilts of its axis
+  toward the unit vectors e₁, e₂ perpendicular to it (Rᵀ B_j for a moment |m_j| e: the
+  dipole field is linear in the moment, so this is the exact derivative);
+- per Hall axis c: gain (B_c e_c), misalignment (e_c × B: column c of −[B]×), offset (e_c).
+
+These are a σ, not a mean, so the point dipole stands for the EPMs (a few % from the exact
+cylinder). One numba kernel loops over configurations and EPMs: the block's numpy version
+cost about 1 ms in every smoother update, mostly in the overhead of small-array calls.
+"""
+
+import numba
+import numpy as np
+
+from factors.dipole import MU0_OVER_4PI
+
+
+@numba.njit(cache=True)
+def _dipole(r, moment_vector):
+    """Field (3,) T and gradient (3, 3) T/m of a dipole of moment vector μ0/4π·m (T·m³) at offset r (m)."""
+    d2 = r[0] * r[0] + r[1] * r[1] + r[2] * r[2]
+    inv_d2 = 1.0 / d2
+    inv_d3 = inv_d2 * np.sqrt(inv_d2)
+    r_dot_m = r[0] * moment_vector[0] + r[1] * moment_vector[1] + r[2] * moment_vector[2]
+    field = np.empty(3)
+    for a in range(3):
+        field[a] = inv_d3 * (3.0 * r_dot_m * inv_d2 * r[a] - moment_vector[a])
+    k5 = 3.0 * inv_d3 * inv_d2
+    gradient = np.empty((3, 3))
+    for a in range(3):
+        h_a = moment_vector[a] - 2.5 * r_dot_m * inv_d2 * r[a]
+        for b in range(3):
+            h_b = moment_vector[b] - 2.5 * r_dot_m * inv_d2 * r[b]
+            gradient[a, b] = k5 * (r[a] * h_b + h_a * r[b])
+        gradient[a, a] += k5 * r_dot_m
+    return field, gradient
+
+
+@numba.njit(cache=True)
+def _perpendiculars(axis):
+    """Two unit vectors perpendicular to the unit ``axis`` and to each other."""
+    helper = np.array([1.0, 0.0, 0.0]) if abs(axis[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
+    first = np.cross(axis, helper)
+    first /= np.sqrt(first @ first)
+    return first, np.cross(axis, first)
+
+
+@numba.njit(cache=True)
+def _rows(R, p, epm_position, epm_axis, scaled_moment):
+    k, m = epm_position.shape[0], epm_position.shape[1]
+    J_pose = np.zeros((k, 3, 6))
+    J_errors = np.zeros((k, 3, 6 * m + 9))
+    R_T = R.T.copy()
+    for i in range(k):
+        total = np.zeros(3)
+        total_gradient = np.zeros((3, 3))
+        for j in range(m):
+            r = p - epm_position[i, j]
+            axis = epm_axis[i, j]
+            field, gradient = _dipole(r, scaled_moment[j] * axis)
+            total += field
+            total_gradient += gradient
+            column = 6 * j
+            J_errors[i, :, column:column + 3] = -(R_T @ gradient)
+            J_errors[i, :, column + 3] = R_T @ field
+            first, second = _perpendiculars(axis)
+            J_errors[i, :, column + 4] = R_T @ _dipole(r, scaled_moment[j] * first)[0]
+            J_errors[i, :, column + 5] = R_T @ _dipole(r, scaled_moment[j] * second)[0]
+        sensor = R_T @ total
+        hall = 6 * m
+        for c in range(3):
+            J_errors[i, c, hall + 3 * c] = sensor[c]  # gain
+            J_errors[i, c, hall + 3 * c + 2] = 1.0  # offset
+        # misalignment: column c of −[B]×
+        J_errors[i, 1, hall + 1], J_errors[i, 2, hall + 1] = -sensor[2], sensor[1]
+        J_errors[i, 0, hall + 4], J_errors[i, 2, hall + 4] = sensor[2], -sensor[0]
+        J_errors[i, 0, hall + 7], J_errors[i, 1, hall + 7] = -sensor[1], sensor[0]
+        # pose: [Rᵀ B]× (rotation), Rᵀ ∇B R (translation along the sensor axes)
+        J_pose[i, 0, 1], J_pose[i, 0, 2] = -sensor[2], sensor[1]
+        J_pose[i, 1, 0], J_pose[i, 1, 2] = sensor[2], -sensor[0]
+        J_pose[i, 2, 0], J_pose[i, 2, 1] = -sensor[1], sensor[0]
+        J_pose[i, :, 3:] = R_T @ total_gradient @ R
+    return J_pose, J_errors
+
+
+def rig_error_rows(rotation, position, epm_position, epm_axis, epm_moment):
+    """(pose Jacobian (k, 3, 6), rig-error derivatives (k, 3, 6m + 9)) of k configurations
+    (epm_position, epm_axis (k, m, 3) world) at one pose; see the module docstring."""
+    return _rows(np.ascontiguousarray(rotation, dtype=float), np.ascontiguousarray(position, dtype=float),
+                 np.ascontiguousarray(epm_position, dtype=float), np.ascontiguousarray(epm_axis, dtype=float),
+                 MU0_OVER_4PI * np.asarray(epm_moment, dtype=float))
