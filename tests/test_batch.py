@@ -193,3 +193,17 @@ def test_determined_agrees_with_the_quality_gate(rng):
     got = determined(np.array(information), gate)
     assert 20 < sum(expected) < 180
     np.testing.assert_array_equal(got, expected)
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+def test_without_static_a_still_sensor_is_solved_as_well_as_with_it(rig, seed):
+    """The IMU's rest test joins the chain's blocks as tightly as the smoother does, so ``--static``
+    is a hint: exact cylinder, realistic rig errors, 30 s; median error within 1.3 × the one-pose solve's."""
+    recording = simulate(SimulationSpec(n_epms=2, seconds=30, seed=300 + seed, rig_seed=seed, errors="realistic",
+                                        field_model="cylinder"))
+    median = {}
+    for static in (True, False):
+        estimates = [e for e in batch_refine(recording, rig, static=static).estimates if e.ok]
+        assert len(estimates) > 70
+        median[static] = np.median([np.linalg.norm(e.position - recording.truth_position[-1]) for e in estimates])
+    assert median[False] < 1.3 * median[True]
