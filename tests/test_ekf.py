@@ -9,6 +9,7 @@ from factors.lie import so3_exp
 from magfg.estimators.ekf import BatchedEKF, PaperEKF, paper_covariances
 from magfg.core.evaluation import evaluate
 from magfg.sim.simulator import SimulationSpec, simulate
+from magfg.studies.batched_sim import make_scenario
 
 
 def run(rig, recording, **kwargs):
@@ -137,3 +138,67 @@ def test_the_quality_check_leaves_the_papers_filter_unchanged(rig):
                    recording.epm_axis[block])
         np.testing.assert_array_equal(estimate.position, ekf.position[0])
         np.testing.assert_array_equal(estimate.covariance, ekf.covariance[0])
+
+
+def reference_update(rig, R, p, P, accel, mag, epm_position, epm_axis, moment, mag_valid, accel_valid):
+    """One pose's update in plain numpy, the paper's equations in information form.
+
+    h stacks |B_i| and B_i of the valid samples and G from the valid accelerometer sum
+    (factors' models and Jacobians), R is Table I's; P ← P + Qn, Λ = HᵀR⁻¹H,
+    P̄ = P (I + Λ P)⁻¹, T ← T·Exp(P̄ HᵀR⁻¹ỹ). Returns R, p, P̄, ỹᵀR⁻¹ỹ, row count and Λ.
+    """
+    P = P + paper_covariances(rig.ekf)[1]
+    norm, J_norm = field_norm(R, p, epm_position, epm_axis, moment, rig.field_model)
+    field, J_field = field_in_sensor(R, p, epm_position, epm_axis, moment, rig.field_model)
+    up, J_up = gravity_direction(R, rig.up_world)
+    v = mag_valid
+    residual = [np.linalg.norm(mag[v], axis=1) - norm[v], (mag[v] - field[v]).ravel()]
+    H = [J_norm[v].reshape(-1, 6), J_field[v].reshape(-1, 6)]
+    weight = [np.full(v.sum(), 1 / rig.ekf.r_field_norm), np.tile(1 / np.asarray(rig.ekf.r_field), v.sum())]
+    g = accel[accel_valid].sum(axis=0)
+    if np.linalg.norm(g) > 0:
+        residual.append(g / np.linalg.norm(g) - up)
+        H.append(J_up)
+        weight.append(np.full(3, 1 / rig.ekf.r_gravity))
+    residual, H, weight = np.concatenate(residual), np.concatenate(H), np.concatenate(weight)
+    information = H.T @ (weight[:, None] * H)
+    posterior = P @ np.linalg.inv(np.eye(6) + information @ P)
+    posterior = 0.5 * (posterior + posterior.T)
+    R_new, p_new = se3_retract(R, p, posterior @ H.T @ (weight * residual))
+    return R_new, p_new, posterior, np.sum(weight * residual**2), len(residual), information
+
+
+@pytest.mark.parametrize("field_model", ["cylinder", "dipole"])
+def test_batched_update_matches_the_per_pose_reference(rig, field_model):
+    """Every output of one BatchedEKF.update, pose by pose, to 1e-12 relative: from T0 = I (the
+    first update) and from states near the truth (tracking), with samples left out, a pose that
+    has no valid accelerometer sample and a frozen (diverged) filter that must stay unchanged."""
+    rig = rig.with_field_model(field_model)
+    scenario = make_scenario(rig, 2, rig.block, 1, 12, seed=8)
+    readings = scenario.block_readings(rig, 0, np.random.default_rng(scenario.noise_seed))
+    rng = np.random.default_rng(3)
+    mag_valid, accel_valid = rng.random((2, 12, rig.block)) > 0.2
+    accel_valid[1] = False
+    epm_position, epm_axis = scenario.epm_position, scenario.epm_axis
+    near_truth = (scenario.rotation @ so3_exp(rng.normal(scale=0.02, size=(12, 3))),
+                  scenario.position + rng.normal(scale=2e-3, size=(12, 3)))
+    for rotation, position in ((None, None), near_truth):
+        ekf = BatchedEKF(rig, 12, scenario.epm_moment, rotation, position)
+        ekf.covariance = ekf.covariance * rng.uniform(0.1, 1.0, size=(12, 1, 1))
+        ekf.diverged[5] = True
+        before = ekf.rotation.copy(), ekf.position.copy(), ekf.covariance.copy()
+        ekf.update(readings["accel"], readings["mag"], epm_position, epm_axis, mag_valid, accel_valid)
+        for pose in set(range(12)) - {5}:
+            R, p, P, chi2, rows, information = reference_update(
+                rig, before[0][pose], before[1][pose], before[2][pose], readings["accel"][pose], readings["mag"][pose],
+                epm_position, epm_axis, scenario.epm_moment, mag_valid[pose], accel_valid[pose])
+            np.testing.assert_allclose(ekf.rotation[pose], R, rtol=0, atol=1e-12)
+            np.testing.assert_allclose(ekf.position[pose], p, rtol=0, atol=1e-12 * np.abs(p).max())
+            np.testing.assert_allclose(ekf.covariance[pose], P, rtol=0, atol=1e-12 * np.abs(P).max())
+            np.testing.assert_allclose(ekf.block_information[pose], information, rtol=0,
+                                       atol=1e-12 * np.abs(information).max())
+            np.testing.assert_allclose(ekf.innovation_chi2[pose], chi2, rtol=1e-12)
+            assert ekf.innovation_rows[pose] == rows
+        assert ekf.innovation_rows[1] == 4 * mag_valid[1].sum()  # no gravity rows without an accelerometer sample
+        for state, old in zip((ekf.rotation, ekf.position, ekf.covariance), before):
+            np.testing.assert_array_equal(state[5], old[5])

@@ -3,19 +3,22 @@
 State: world-from-sensor pose T and its covariance P (6, 6) in the right-perturbation
 tangent ξ = [ω, v]. One update consumes a block of n samples (n EPM configurations):
 h = [|B_1| … |B_n|, B_1 … B_n, G] with B_i the sensor-frame field and G the unit up
-direction in the sensor frame (its rows are stacked here sample by sample, [|B_i|, B_i],
-then G). Prediction is the paper's static model, P ← P + Qn (the paper uses no gyro
-input); the update is T ← T·Exp(K ỹ), P̄ = P − K S Kᵀ, computed in the
+direction in the sensor frame. Prediction is the paper's static model, P ← P + Qn (the
+paper uses no gyro input); the update is T ← T·Exp(K ỹ), P̄ = P − K S Kᵀ, computed in the
 algebraically identical information form (P⁻¹ + Hᵀ R⁻¹ H)⁻¹ so that a block costs 6 × 6
-solves instead of a (4n + 3)-square one. Covariances are the paper's Table I, from rig.toml.
+work instead of a (4n + 3)-square solve. Covariances are the paper's Table I, from rig.toml.
 
-``BatchedEKF`` runs many independent filters at once (one per simulated pose) in numpy;
-``PaperEKF`` is the online, one-sample-at-a-time filter built on it with a batch of one.
+``BatchedEKF`` runs many independent filters at once (one per simulated pose): numpy calls
+the rig's field model for every pose and sample, then one numba kernel (compiled on first
+use, cached on disk) does the rest pose by pose; ``PaperEKF`` is the online,
+one-sample-at-a-time filter built on it with a batch of one.
 """
 
+import math
+
+import numba
 import numpy as np
 
-from factors.lie import hat, se3_retract
 from magfg.core.estimate import POOR_FIT, Estimate
 from magfg.core.sample import SampleAccount
 from magfg.estimators.outliers import SampleScreen
@@ -29,8 +32,7 @@ MIN_EPM_DISTANCE = 0.01  # m: an estimate this close to an EPM centre has diverg
 # factor graph's 1000 at 3.9 µT) the block is not explained within R. The same R makes the
 # information's σ about 30 × pessimistic, so the σ limit is the paper's 5 mm tolerance itself.
 EKF_GATE = QualityGate(max_reduced_chi2=2.0, max_position_sigma=5e-3)
-_EYE3, _EYE6 = np.eye(3), np.eye(6)
-_EYE3.flags.writeable = _EYE6.flags.writeable = False
+_SMALL_ANGLE = 1e-8  # rad; below this the retraction's coefficients use their Taylor series (as factors.lie)
 
 
 def paper_covariances(ekf_params):
@@ -40,12 +42,190 @@ def paper_covariances(ekf_params):
     return p0, qn
 
 
-def _congruence(R):
-    """(P, 9, 9) matrices K, K[3j + k, 3i + l] = R_ji R_kl: flattened row-major, Rᵀ G R = G K.
+@numba.njit(cache=True, error_model="numpy")
+def _accumulate(information, gradient, h, residual, weight):
+    """Add one row h (6,) of H with residual ỹ and weight R⁻¹: Λ += w h hᵀ (upper triangle), g += w h ỹ.
 
-    One product per pose then rotates all n gradients of a block into the sensor frame.
+    Returns w ỹ², the row's χ² term."""
+    for a in range(6):
+        wa = weight * h[a]
+        if wa != 0.0:
+            for b in range(a, 6):
+                information[a, b] += wa * h[b]
+            gradient[a] += wa * residual
+    return weight * residual * residual
+
+
+@numba.njit(cache=True, error_model="numpy")
+def _cholesky(A, L):
+    """Lower-triangular L (6, 6) with L Lᵀ = A for a symmetric positive definite A (NaN if it is not)."""
+    for j in range(6):
+        s = A[j, j]
+        for k in range(j):
+            s -= L[j, k] * L[j, k]
+        L[j, j] = math.sqrt(s) if s > 0.0 else np.nan
+        for i in range(j + 1, 6):
+            s = A[i, j]
+            for k in range(j):
+                s -= L[i, k] * L[j, k]
+            L[i, j] = s / L[j, j]
+        for i in range(j):
+            L[i, j] = 0.0
+
+
+@numba.njit(cache=True, error_model="numpy")
+def _posterior(prior, information, posterior, L, M, C, X):
+    """(prior⁻¹ + Λ)⁻¹ into ``posterior`` as X Xᵀ, X = L C⁻ᵀ, with L Lᵀ = prior and C Cᵀ = I + Lᵀ Λ L.
+
+    I + Lᵀ Λ L has eigenvalues ≥ 1, so no ill-conditioned matrix is inverted, and X Xᵀ is
+    symmetric to the last bit. ``information`` holds Λ's upper triangle; L, M, C, X are scratch.
     """
-    return (R[:, :, None, :, None] * R[:, None, :, None, :]).reshape(-1, 9, 9)
+    _cholesky(prior, L)
+    for i in range(6):  # X = Λ L (Λ from its upper triangle)
+        for j in range(6):
+            s = 0.0
+            for k in range(6):
+                s += (information[i, k] if i <= k else information[k, i]) * L[k, j]
+            X[i, j] = s
+    for i in range(6):  # M = I + Lᵀ X, filled symmetric
+        for j in range(i, 6):
+            s = 0.0
+            for k in range(i, 6):  # L[k, i] = 0 for k < i
+                s += L[k, i] * X[k, j]
+            M[i, j] = M[j, i] = s + (1.0 if i == j else 0.0)
+    _cholesky(M, C)
+    for i in range(6):  # row i of X: solve C xᵢ = (row i of L) by forward substitution, so X Cᵀ = L
+        for j in range(6):
+            s = L[i, j]
+            for k in range(j):
+                s -= C[j, k] * X[i, k]
+            X[i, j] = s / C[j, j]
+    for i in range(6):
+        for j in range(i, 6):
+            s = 0.0
+            for k in range(6):
+                s += X[i, k] * X[j, k]
+            posterior[i, j] = posterior[j, i] = s
+
+
+@numba.njit(cache=True, error_model="numpy")
+def _retract(R, p, xi, R_out, p_out, W, RJ):
+    """T·Exp(ξ) as ``factors.lie.se3_retract``: R' = R + R J_l W, p' = p + R J_l v, W = [ω]×."""
+    w0, w1, w2 = xi[0], xi[1], xi[2]
+    theta2 = w0 * w0 + w1 * w1 + w2 * w2
+    theta = math.sqrt(theta2)
+    if theta < _SMALL_ANGLE:
+        b, c = 0.5 - theta2 / 24.0, 1.0 / 6.0 - theta2 / 120.0
+    else:
+        b, c = (1.0 - math.cos(theta)) / theta2, (theta - math.sin(theta)) / (theta2 * theta)
+    W[0, 0], W[0, 1], W[0, 2] = 0.0, -w2, w1
+    W[1, 0], W[1, 1], W[1, 2] = w2, 0.0, -w0
+    W[2, 0], W[2, 1], W[2, 2] = -w1, w0, 0.0
+    for i in range(3):  # R J_l = R (I + b W + c W²)
+        for j in range(3):
+            s = R[i, j]
+            for k in range(3):
+                wk = b * W[k, j]
+                for l in range(3):
+                    wk += c * W[k, l] * W[l, j]
+                s += R[i, k] * wk
+            RJ[i, j] = s
+    for i in range(3):
+        s = p[i]
+        for j in range(3):
+            t = R[i, j]
+            for k in range(3):
+                t += RJ[i, k] * W[k, j]
+            R_out[i, j] = t
+            s += RJ[i, j] * xi[3 + j]
+        p_out[i] = s
+
+
+@numba.njit(cache=True, error_model="numpy")
+def _update_kernel(rotation, position, covariance, active, process_noise, field_world, gradient_world, accel, mag,
+                   mag_valid, accel_valid, up_world, sample_weights, gravity_weights):
+    """The update of ``BatchedEKF.update`` after the field model, pose by pose.
+
+    rotation (P, 3, 3), position (P, 3) m, covariance (P, 6, 6); active (P,) bool: inactive
+    (frozen) poses are evaluated at R = I (their field was taken at a stand-in position) and
+    keep their state. field_world (P, n, 3) T and gradient_world (P, n, 3, 3) T/m at the
+    estimate; accel (P, n, 3) m/s², mag (P, n, 3) T, sensor frame; valid masks (P, n);
+    up_world (3,); weights R⁻¹ of [|B|, B_x, B_y, B_z] (4,) and of [G_x, G_y, G_z] (3,).
+    Returns the new rotation, position and covariance, the innovation χ² ỹᵀR⁻¹ỹ and its
+    row count (P,), and the block's own information HᵀR⁻¹H (P, 6, 6).
+    """
+    n_poses, n = mag.shape[0], mag.shape[1]
+    new_rotation, new_position = np.empty_like(rotation), np.empty_like(position)
+    new_covariance, block_information = np.empty_like(covariance), np.empty_like(covariance)
+    chi2, rows = np.empty(n_poses), np.zeros(n_poses, dtype=np.int64)
+    information, prior, gradient = np.empty((6, 6)), np.empty((6, 6)), np.empty(6)
+    L, M, C, X = np.empty((6, 6)), np.empty((6, 6)), np.empty((6, 6)), np.empty((6, 6))
+    R, GR, Gs, h, b = np.empty((3, 3)), np.empty((3, 3)), np.empty((3, 3)), np.empty(6), np.empty(3)
+    step, W, RJ = np.empty(6), np.empty((3, 3)), np.empty((3, 3))
+    for p in range(n_poses):
+        for i in range(3):
+            for j in range(3):
+                R[i, j] = rotation[p, i, j] if active[p] else (1.0 if i == j else 0.0)
+        information[:] = 0.0
+        gradient[:] = 0.0
+        total = 0.0
+        for s in range(n):
+            if not mag_valid[p, s]:
+                continue
+            rows[p] += 4
+            f, G = field_world[p, s], gradient_world[p, s]
+            for i in range(3):  # b = Rᵀ f, GR = G R
+                b[i] = R[0, i] * f[0] + R[1, i] * f[1] + R[2, i] * f[2]
+                for j in range(3):
+                    GR[i, j] = G[i, 0] * R[0, j] + G[i, 1] * R[1, j] + G[i, 2] * R[2, j]
+            for i in range(3):  # Gs = Rᵀ G R, the gradient in the sensor frame
+                for j in range(3):
+                    Gs[i, j] = R[0, i] * GR[0, j] + R[1, i] * GR[1, j] + R[2, i] * GR[2, j]
+            norm = math.sqrt(b[0] * b[0] + b[1] * b[1] + b[2] * b[2])
+            m0, m1, m2 = mag[p, s, 0], mag[p, s, 1], mag[p, s, 2]
+            h[0] = h[1] = h[2] = 0.0  # |B|: ∂/∂ω = 0, ∂/∂v = b̂ᵀ Gs
+            for j in range(3):
+                h[3 + j] = (b[0] * Gs[0, j] + b[1] * Gs[1, j] + b[2] * Gs[2, j]) / norm
+            total += _accumulate(information, gradient, h, math.sqrt(m0 * m0 + m1 * m1 + m2 * m2) - norm,
+                                 sample_weights[0])
+            for i in range(3):  # B: ∂/∂ω = [b]×, ∂/∂v = Gs
+                h[0], h[1], h[2] = (0.0, -b[2], b[1]) if i == 0 else ((b[2], 0.0, -b[0]) if i == 1 else (-b[1], b[0], 0.0))
+                h[3], h[4], h[5] = Gs[i, 0], Gs[i, 1], Gs[i, 2]
+                total += _accumulate(information, gradient, h, mag[p, s, i] - b[i], sample_weights[1 + i])
+        g0 = g1 = g2 = 0.0  # the gravity block: Σ of the valid accelerometer samples, normalized
+        for s in range(n):
+            if accel_valid[p, s]:
+                g0 += accel[p, s, 0]
+                g1 += accel[p, s, 1]
+                g2 += accel[p, s, 2]
+        g_norm = math.sqrt(g0 * g0 + g1 * g1 + g2 * g2)
+        if g_norm > 0.0:
+            rows[p] += 3
+            for i in range(3):  # u = Rᵀ up
+                b[i] = R[0, i] * up_world[0] + R[1, i] * up_world[1] + R[2, i] * up_world[2]
+            h[3] = h[4] = h[5] = 0.0
+            for i in range(3):  # G: ∂/∂ω = [u]×, ∂/∂v = 0
+                h[0], h[1], h[2] = (0.0, -b[2], b[1]) if i == 0 else ((b[2], 0.0, -b[0]) if i == 1 else (-b[1], b[0], 0.0))
+                measured = (g0 if i == 0 else (g1 if i == 1 else g2)) / g_norm
+                total += _accumulate(information, gradient, h, measured - b[i], gravity_weights[i])
+        chi2[p] = total
+        for i in range(6):
+            for j in range(i, 6):
+                block_information[p, i, j] = block_information[p, j, i] = information[i, j]
+        if not active[p]:
+            new_rotation[p], new_position[p], new_covariance[p] = rotation[p], position[p], covariance[p]
+            continue
+        for i in range(6):
+            for j in range(6):
+                prior[i, j] = covariance[p, i, j] + process_noise[i, j]
+        _posterior(prior, information, new_covariance[p], L, M, C, X)
+        for i in range(6):  # K ỹ = P̄ HᵀR⁻¹ỹ
+            s = 0.0
+            for j in range(6):
+                s += new_covariance[p, i, j] * gradient[j]
+            step[i] = s
+        _retract(R, position[p], step, new_rotation[p], new_position[p], W, RJ)
+    return new_rotation, new_position, new_covariance, chi2, rows, block_information
 
 
 class BatchedEKF:
@@ -57,112 +237,51 @@ class BatchedEKF:
 
     def __init__(self, rig, n_poses, epm_moment, rotation=None, position=None):
         self.rig = rig
+        self.field_model = rig.field_model
         self.epm_moment = np.asarray(epm_moment, dtype=float)
         p0, self.process_noise = paper_covariances(rig.ekf)
         self.rotation = np.broadcast_to(np.eye(3) if rotation is None else rotation, (n_poses, 3, 3)).copy()
         self.position = np.broadcast_to(np.zeros(3) if position is None else position, (n_poses, 3)).copy()
         self.covariance = np.broadcast_to(p0, (n_poses, 6, 6)).copy()
         self.diverged = np.zeros(n_poses, dtype=bool)
-        # The last update's fit (see ``_record_fit``), for the quality check of its estimates.
+        # The last update's fit: the innovation χ² ỹᵀR⁻¹ỹ, its row count and the block's own
+        # information HᵀR⁻¹H, for the quality check of its estimates (see ``update``).
         self.innovation_chi2 = np.full(n_poses, np.nan)
         self.innovation_rows = np.zeros(n_poses, dtype=int)
         self.block_information = np.zeros((n_poses, 6, 6))
-        self.up_world = rig.up_world
-        # Information weights R⁻¹ of one sample's rows [field norm, field x, y, z] (1/T²) and of the
-        # gravity block's rows [padding, up x, y, z]; the padding row carries no information.
-        w_field = 1.0 / np.asarray(rig.ekf.r_field, dtype=float)
-        self._sample_weights = np.concatenate([[1.0 / rig.ekf.r_field_norm], w_field])
-        self._gravity_weights = np.array([0.0] + [1.0 / rig.ekf.r_gravity] * 3)
-        self._row_weights = {}  # n -> (n + 1, 4) weights of a block update's rows, made once per n
-
-    def _weights(self, n):
-        """Weights R⁻¹ (n + 1, 4) of the stacked rows for blocks of n samples (see ``update``)."""
-        if n not in self._row_weights:
-            weights = np.concatenate([np.tile(self._sample_weights, (n, 1)), self._gravity_weights[None]])
-            weights.flags.writeable = False
-            self._row_weights[n] = weights
-        return self._row_weights[n]
+        self.up_world = np.ascontiguousarray(rig.up_world, dtype=float)
+        # Information weights R⁻¹ (1/T², and 1 for the unit up direction) of one sample's rows
+        # [field norm, field x, y, z] and of the gravity rows [up x, y, z].
+        self._sample_weights = np.concatenate([[1.0 / rig.ekf.r_field_norm], 1.0 / np.asarray(rig.ekf.r_field, dtype=float)])
+        self._gravity_weights = np.full(3, 1.0 / rig.ekf.r_gravity)
 
     def update(self, accel, mag, epm_position, epm_axis, mag_valid=None, accel_valid=None):
         """One prediction + update on a block of n samples for every pose.
 
         accel (P, n, 3) m/s² and mag (P, n, 3) T, sensor frame; epm_position (n, m, 3) or
         (P, n, m, 3) m and epm_axis likewise, world frame. ``mag_valid`` / ``accel_valid``
-        (P, n) bool exclude samples (e.g. saturated) by giving them zero weight.
-        """
-        n_poses, n = mag.shape[:2]
-        mag_valid = np.ones((n_poses, n), dtype=bool) if mag_valid is None else mag_valid
-        accel_valid = np.ones((n_poses, n), dtype=bool) if accel_valid is None else accel_valid
-        # Frozen (diverged) filters are evaluated at a harmless stand-in pose, then left unchanged.
-        frozen = np.count_nonzero(self.diverged) > 0
-        R, position = self.rotation, self.position
-        if frozen:
-            active = ~self.diverged
-            R = np.where(active[:, None, None], R, _EYE3)
-            position = np.where(active[:, None], position, 0.0)
-        field_world, gradient_world = self.rig.field_model(position[:, None, :], epm_position, epm_axis,
-                                                           self.epm_moment)  # (P, n, 3) T, (P, n, 3, 3) T/m
-        field = field_world @ R  # sensor frame, Rᵀ B (rows)
-        gradient = (gradient_world.reshape(n_poses, n, 9) @ _congruence(R)).reshape(n_poses, n, 3, 3)  # Rᵀ (dB/dp) R
-        Hy, weight = self._rows(R, field, gradient, accel, mag, mag_valid, accel_valid)
-        posterior, step, information = self._information_step(Hy, weight)
-        self._record_fit(Hy, weight, information)
-        new_rotation, new_position = se3_retract(R, self.position, step)
-        if frozen:
-            new_rotation = np.where(active[:, None, None], new_rotation, self.rotation)
-            new_position = np.where(active[:, None], new_position, self.position)
-            posterior = np.where(active[:, None, None], posterior, self.covariance)
-        self.rotation, self.position, self.covariance = new_rotation, new_position, posterior
-        self._mark_diverged(epm_position)
+        (P, n) bool exclude samples (e.g. saturated): their rows are left out of h.
 
-    def _rows(self, R, field, gradient, accel, mag, mag_valid, accel_valid):
-        """[H | ỹ] (P, 4 (n + 1), 7) and the row weights R⁻¹ (P, 4 (n + 1), 1) of the paper's h.
-
-        h is stacked in n + 1 blocks of 4 rows: sample i gives [|B_i|, B_i] (field and gradient in
-        the sensor frame, T and T/m), the gravity block [padding, G] (a zero row of zero weight
-        keeps the blocks alike). Columns 0-5 are H with respect to [ω, v] (see factors.models),
-        column 6 the innovation, so that one product gives both HᵀR⁻¹H and HᵀR⁻¹ỹ.
-        """
-        n_poses, n = mag.shape[:2]
-        # The n + 1 predicted vectors, then the n + 1 measured ones (mag, Σ valid accel): one norm call.
-        vectors = np.concatenate([field, (self.up_world @ R)[:, None], mag, accel_valid[:, None, :] @ accel], axis=1)
-        norms = np.sqrt(np.einsum("pbi,pbi->pb", vectors, vectors))
-        predicted, measured = vectors[:, :n + 1], vectors[:, n + 1:]
-        predicted_norm, measured_norm = norms[:, :n + 1], norms[:, n + 1:]
-        gravity_ok = measured_norm[:, n] > 0  # false when no sample is valid: the sum is then exactly 0
-        np.divide(measured[:, n], measured_norm[:, n, None], out=measured[:, n], where=gravity_ok[:, None])
-        valid = np.concatenate([mag_valid, gravity_ok[:, None]], axis=1)  # (P, n + 1)
-        weight = (valid[..., None] * self._weights(n)).reshape(n_poses, -1, 1)
-        Hy = np.zeros((n_poses, n + 1, 4, 7))
-        Hy[:, :n, 0, 3:6] = np.einsum("pni,pnij->pnj", field / predicted_norm[:, :n, None], gradient)  # ∂|B|/∂v
-        Hy[..., 1:, :3] = hat(predicted)
-        Hy[:, :n, 1:, 3:6] = gradient
-        np.subtract(measured_norm, predicted_norm, out=Hy[..., 0, 6])
-        np.subtract(measured, predicted, out=Hy[..., 1:, 6])
-        return Hy.reshape(n_poses, 4 * (n + 1), 7), weight
-
-    def _information_step(self, Hy, weight):
-        """Posterior covariance (P, 6, 6) and step K ỹ (P, 6) from [H | ỹ] and row weights (see ``_rows``)."""
-        HtW = (Hy[..., :6] * weight).swapaxes(-1, -2)  # Hᵀ R⁻¹ (rows left out have zero weight)
-        information = HtW @ Hy  # [HᵀR⁻¹H | HᵀR⁻¹ỹ]
-        prior = self.covariance + self.process_noise
-        # (P⁻¹ + HᵀR⁻¹H)⁻¹ = P (I + HᵀR⁻¹H P)⁻¹: one 6 × 6 inverse per pose.
-        posterior = prior @ np.linalg.inv(_EYE6 + information[..., :6] @ prior)
-        posterior = 0.5 * (posterior + posterior.swapaxes(-1, -2))
-        return posterior, (posterior @ information[..., 6:])[..., 0], information
-
-    def _record_fit(self, Hy, weight, information):
-        """Keep the update's fit: innovation χ², its row count and the block's own information HᵀR⁻¹H.
-
-        The innovation ỹ (the block's misfit at the predicted pose) is normalized by R alone,
-        ỹᵀR⁻¹ỹ: does the predicted pose explain the block within the measurement noise? (By
+        The innovation χ² (``innovation_chi2``) is ỹᵀR⁻¹ỹ at the predicted pose, normalized by
+        R alone: does the predicted pose explain the block within the measurement noise? (By
         S = H P Hᵀ + R it would also allow the paper's large orientation Qn, ~1.8° per step,
         i.e. hundreds of µT at mT fields: too loose to tell a pose 30 mm off.)
         """
-        innovation = Hy[..., 6]
-        self.innovation_chi2 = np.einsum("pr,pr->p", weight[..., 0], innovation * innovation)
-        self.innovation_rows = np.count_nonzero(weight[..., 0], axis=-1)
-        self.block_information = information[..., :6]
+        n_poses, n = mag.shape[:2]
+        mag_valid = np.ones((n_poses, n), dtype=bool) if mag_valid is None else np.asarray(mag_valid, dtype=bool)
+        accel_valid = np.ones((n_poses, n), dtype=bool) if accel_valid is None else np.asarray(accel_valid, dtype=bool)
+        # Frozen (diverged) filters are evaluated at a harmless stand-in position, then left unchanged.
+        active = ~self.diverged
+        position = self.position if active.all() else np.where(active[:, None], self.position, 0.0)
+        field_world, gradient_world = self.field_model(position[:, None, :], epm_position, epm_axis,
+                                                       self.epm_moment)  # (P, n, 3) T, (P, n, 3, 3) T/m
+        c = np.ascontiguousarray
+        (self.rotation, self.position, self.covariance, self.innovation_chi2, self.innovation_rows,
+         self.block_information) = _update_kernel(
+            c(self.rotation), c(self.position), c(self.covariance), active, self.process_noise, c(field_world),
+            c(gradient_world), c(accel, dtype=float), c(mag, dtype=float), c(mag_valid), c(accel_valid),
+            self.up_world, self._sample_weights, self._gravity_weights)
+        self._mark_diverged(epm_position)
 
     def _mark_diverged(self, epm_position):
         """Freeze filters whose position is non-finite, too far out, or at an EPM of the last sample."""
@@ -170,7 +289,7 @@ class BatchedEKF:
         offsets = position[:, None, :] - epm_position[..., -1, :, :]  # (P, m, 3) m
         closest = np.einsum("pmi,pmi->pm", offsets, offsets).min(axis=-1)
         # NaN fails every comparison, so "ok" is false for a non-finite position. A non-finite
-        # rotation always comes with one: p' = p + R J_l v (se3_retract) involves every entry of R and ξ.
+        # rotation always comes with one: p' = p + R J_l v involves every entry of R and ξ.
         ok = (closest >= MIN_EPM_DISTANCE**2) & (np.einsum("pi,pi->p", position, position) <= DIVERGENCE_RADIUS**2)
         self.diverged |= ~ok
 
