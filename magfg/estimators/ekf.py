@@ -42,18 +42,26 @@ def paper_covariances(ekf_params):
     return p0, qn
 
 
-@numba.njit(cache=True, error_model="numpy")
-def _accumulate(information, gradient, h, residual, weight):
-    """Add one row h (6,) of H with residual ỹ and weight R⁻¹: Λ += w h hᵀ (upper triangle), g += w h ỹ.
+@numba.njit(cache=True, error_model="numpy", inline="always")
+def _accumulate(information, gradient, H, residual, weight, rows):
+    """Add ``rows`` rows of H (4, 6) with residuals ỹ and weights R⁻¹ (4,): Λ += Hᵀ W H (upper
+    triangle), g += Hᵀ W ỹ. Returns their χ² terms Σ w ỹ².
 
-    Returns w ỹ², the row's χ² term."""
+    Each entry of Λ takes the rows' sum in one go, one memory update per entry and call."""
+    chi2 = 0.0
+    for r in range(rows):
+        chi2 += weight[r] * residual[r] * residual[r]
     for a in range(6):
-        wa = weight * h[a]
-        if wa != 0.0:
-            for b in range(a, 6):
-                information[a, b] += wa * h[b]
-            gradient[a] += wa * residual
-    return weight * residual * residual
+        t = 0.0
+        for r in range(rows):
+            t += weight[r] * H[r, a] * residual[r]
+        gradient[a] += t
+        for b in range(a, 6):
+            t = 0.0
+            for r in range(rows):
+                t += weight[r] * H[r, a] * H[r, b]
+            information[a, b] += t
+    return chi2
 
 
 @numba.njit(cache=True, error_model="numpy")
@@ -141,6 +149,14 @@ def _retract(R, p, xi, R_out, p_out, W, RJ):
         p_out[i] = s
 
 
+@numba.njit(cache=True, error_model="numpy", inline="always")
+def _hat_rows(H, x, first):
+    """Rows first … first + 2, columns 0-2 of H: [x]×, the ∂/∂ω of Rᵀ y for x = Rᵀ y."""
+    H[first, 0], H[first, 1], H[first, 2] = 0.0, -x[2], x[1]
+    H[first + 1, 0], H[first + 1, 1], H[first + 1, 2] = x[2], 0.0, -x[0]
+    H[first + 2, 0], H[first + 2, 1], H[first + 2, 2] = -x[1], x[0], 0.0
+
+
 @numba.njit(cache=True, error_model="numpy")
 def _update_kernel(rotation, position, covariance, active, process_noise, field_world, gradient_world, accel, mag,
                    mag_valid, accel_valid, up_world, sample_weights, gravity_weights):
@@ -160,7 +176,8 @@ def _update_kernel(rotation, position, covariance, active, process_noise, field_
     chi2, rows = np.empty(n_poses), np.zeros(n_poses, dtype=np.int64)
     information, prior, gradient = np.empty((6, 6)), np.empty((6, 6)), np.empty(6)
     L, M, C, X = np.empty((6, 6)), np.empty((6, 6)), np.empty((6, 6)), np.empty((6, 6))
-    R, GR, Gs, h, b = np.empty((3, 3)), np.empty((3, 3)), np.empty((3, 3)), np.empty(6), np.empty(3)
+    R, GR, Gs, b = np.empty((3, 3)), np.empty((3, 3)), np.empty((3, 3)), np.empty(3)
+    H, residual = np.empty((4, 6)), np.empty(4)  # one sample's rows of H (or the gravity block's 3) and ỹ
     step, W, RJ = np.empty(6), np.empty((3, 3)), np.empty((3, 3))
     for p in range(n_poses):
         for i in range(3):
@@ -183,15 +200,15 @@ def _update_kernel(rotation, position, covariance, active, process_noise, field_
                     Gs[i, j] = R[0, i] * GR[0, j] + R[1, i] * GR[1, j] + R[2, i] * GR[2, j]
             norm = math.sqrt(b[0] * b[0] + b[1] * b[1] + b[2] * b[2])
             m0, m1, m2 = mag[p, s, 0], mag[p, s, 1], mag[p, s, 2]
-            h[0] = h[1] = h[2] = 0.0  # |B|: ∂/∂ω = 0, ∂/∂v = b̂ᵀ Gs
+            H[0, 0] = H[0, 1] = H[0, 2] = 0.0  # |B|: ∂/∂ω = 0, ∂/∂v = b̂ᵀ Gs
             for j in range(3):
-                h[3 + j] = (b[0] * Gs[0, j] + b[1] * Gs[1, j] + b[2] * Gs[2, j]) / norm
-            total += _accumulate(information, gradient, h, math.sqrt(m0 * m0 + m1 * m1 + m2 * m2) - norm,
-                                 sample_weights[0])
-            for i in range(3):  # B: ∂/∂ω = [b]×, ∂/∂v = Gs
-                h[0], h[1], h[2] = (0.0, -b[2], b[1]) if i == 0 else ((b[2], 0.0, -b[0]) if i == 1 else (-b[1], b[0], 0.0))
-                h[3], h[4], h[5] = Gs[i, 0], Gs[i, 1], Gs[i, 2]
-                total += _accumulate(information, gradient, h, mag[p, s, i] - b[i], sample_weights[1 + i])
+                H[0, 3 + j] = (b[0] * Gs[0, j] + b[1] * Gs[1, j] + b[2] * Gs[2, j]) / norm
+            residual[0] = math.sqrt(m0 * m0 + m1 * m1 + m2 * m2) - norm
+            _hat_rows(H, b, 1)  # B: ∂/∂ω = [b]×, ∂/∂v = Gs
+            for i in range(3):
+                H[1 + i, 3], H[1 + i, 4], H[1 + i, 5] = Gs[i, 0], Gs[i, 1], Gs[i, 2]
+                residual[1 + i] = mag[p, s, i] - b[i]
+            total += _accumulate(information, gradient, H, residual, sample_weights, 4)
         g0 = g1 = g2 = 0.0  # the gravity block: Σ of the valid accelerometer samples, normalized
         for s in range(n):
             if accel_valid[p, s]:
@@ -203,11 +220,11 @@ def _update_kernel(rotation, position, covariance, active, process_noise, field_
             rows[p] += 3
             for i in range(3):  # u = Rᵀ up
                 b[i] = R[0, i] * up_world[0] + R[1, i] * up_world[1] + R[2, i] * up_world[2]
-            h[3] = h[4] = h[5] = 0.0
-            for i in range(3):  # G: ∂/∂ω = [u]×, ∂/∂v = 0
-                h[0], h[1], h[2] = (0.0, -b[2], b[1]) if i == 0 else ((b[2], 0.0, -b[0]) if i == 1 else (-b[1], b[0], 0.0))
-                measured = (g0 if i == 0 else (g1 if i == 1 else g2)) / g_norm
-                total += _accumulate(information, gradient, h, measured - b[i], gravity_weights[i])
+            _hat_rows(H, b, 0)  # G: ∂/∂ω = [u]×, ∂/∂v = 0
+            for i in range(3):
+                H[i, 3] = H[i, 4] = H[i, 5] = 0.0
+            residual[0], residual[1], residual[2] = g0 / g_norm - b[0], g1 / g_norm - b[1], g2 / g_norm - b[2]
+            total += _accumulate(information, gradient, H, residual, gravity_weights, 3)
         chi2[p] = total
         for i in range(6):
             for j in range(i, 6):
