@@ -17,6 +17,7 @@ from magfg.studies import conditioning, motion, observability, observer, observe
 from magfg.studies.batched_sim import make_scenario
 from magfg.studies.configurations import independent_configurations
 from magfg.studies.parallel import Execution, run_chunks
+from magfg.studies.report import comparison_table
 from magfg.studies.runs import run_ekf, run_smoother, smoother_class
 
 SEQUENTIAL = Execution(jobs=1, backend="sequential", progress=False)
@@ -179,15 +180,37 @@ def test_small_conditioning_study_checks_the_papers_claims(tmp_path):
         p.name for p in tmp_path.iterdir()}
 
 
-def test_small_observer10k_reports_the_headline_fractions(rig, tmp_path):
-    params = observer10k.Params(poses=24, iterations=160, chunk=12, diagnostics=12)
+@pytest.mark.parametrize("paths", ["smooth", "independent"])
+def test_small_observer10k_reports_the_headline_fractions_on_both_path_models(rig, tmp_path, paths):
+    params = observer10k.Params(poses=24, iterations=160, chunk=12, diagnostics=12, paths=paths)
     summary = observer10k.run(params, tmp_path, SEQUENTIAL)
-    assert summary["poses"] == 24 and summary["seconds"] > 0
+    assert summary["poses"] == 24 and summary["seconds"] > 0 and summary["paths"] == paths
     for key in ("converged_fraction", "below_1mm_fraction", "diverged_fraction", "orientation_converged_fraction"):
         assert 0.0 <= summary[key] <= 1.0, key
     assert summary["latest_detectable_step"] == 11
-    assert set(summary["diagnostics"]) >= {"converged_by_start_angle", *observer10k.VARIANTS}
+    assert set(summary["diagnostics"]) >= {"converged_by_start_angle", *observer10k.variants(paths)}
+    other = observer10k.other_paths(paths)
+    assert summary["by_paths"][paths]["poses"] == 24 and summary["by_paths"][other]["poses"] == 12
+    assert summary["by_paths"][paths]["converged_fraction"] == summary["converged_fraction"]
+    # The other model's run is the diagnostic variant of that name, on the first 12 poses.
+    assert summary["by_paths"][other]["converged_fraction"] == summary["diagnostics"][observer10k.PATH_LABELS[other]]
+    table = comparison_table(tmp_path / "report.md")
+    for label in observer10k.PATH_LABELS.values():
+        assert sum(f"; {label}," in row for row in table.splitlines()) == 3, label
     assert {"observer10k.png", "observer10k_why.png"} <= {p.name for p in tmp_path.iterdir()}
+
+
+def test_independent_paths_draw_each_configuration_afresh_and_unknown_paths_are_refused(rig):
+    smooth = make_scenario(rig, 2, rig.block, 2, 3, seed=4)
+    independent = make_scenario(rig, 2, rig.block, 2, 3, seed=4, paths="independent")
+    np.testing.assert_array_equal(smooth.rotation, independent.rotation)  # same poses, other EPM configurations
+    step = rig.epm.motion.max_speed / rig.rate  # m: the most a smooth path's EPM moves between samples
+    assert np.linalg.norm(np.diff(smooth.epm_position, axis=0), axis=-1).max() <= step * (1 + 1e-9)
+    assert np.median(np.linalg.norm(np.diff(independent.epm_position, axis=0), axis=-1)) > 10 * step
+    with pytest.raises(ValueError, match="unknown EPM paths 'straight'"):
+        make_scenario(rig, 2, rig.block, 2, 3, seed=4, paths="straight")
+    with pytest.raises(ValueError, match="unknown EPM paths"):
+        observer.run(dataclasses.replace(observer.QUICK, paths="straight"), "unused", SEQUENTIAL)
 
 
 def test_small_motion_study_compares_with_its_static_baseline(rig, tmp_path):
@@ -223,3 +246,11 @@ def test_study_command_runs_observability_and_checks_its_options(tmp_path):
         study_command.params_for(observer, parser.parse_args(["observer", "--out", "x", "--errors", "bogus"]), load_rig())
     overridden = study_command.params_for(observer10k, parser.parse_args(["observer10k", "--out", "x", "--poses", "7"]), load_rig())
     assert overridden.poses == 7 and overridden.iterations == observer10k.Params().iterations
+    for module in (observer, observer10k, motion):
+        name = module.__name__.rsplit(".", 1)[-1]
+        chosen = study_command.params_for(module, parser.parse_args([name, "--out", "x", "--paths", "independent"]),
+                                          load_rig())
+        assert chosen.paths == "independent"
+        assert study_command.params_for(module, parser.parse_args([name, "--out", "x"]), load_rig()).paths == "smooth"
+    with pytest.raises(SystemExit):
+        parser.parse_args(["observer", "--out", "x", "--paths", "straight"])

@@ -10,6 +10,7 @@ import time
 
 from magfg.commands.arguments import add_rig_option, output_folder, refuse_inapplicable, rig_from_args
 from magfg.studies import conditioning, motion, observability, observer, observer10k
+from magfg.studies.configurations import PATHS
 from magfg.studies.parallel import BACKENDS, Execution
 from magfg.studies.report import comparison_table
 
@@ -64,6 +65,9 @@ def _sizes(parser, module):
             if default is not None:
                 text += f" (default {default}; --quick: {getattr(quick, field)})"
             parser.add_argument(flag, dest=field, type=kind, help=text)
+    if hasattr(full, "paths"):
+        parser.add_argument("--paths", choices=list(PATHS), help="EPM configurations: smooth random arm paths or "
+                            f"independent random configurations, one per sample (default {full.paths})")
 
 
 def configure(parser):

@@ -16,10 +16,10 @@ from dataclasses import dataclass
 import numpy as np
 
 from factors.dipole import MU0_OVER_4PI
-from magfg.sim.epm_paths import random_epm_paths
 from magfg.core.sample import Sample
 from magfg.sim.sensor_model import draw_errors, quantize_and_saturate
 from magfg.sim.sensor_motion import MotionSpec, random_pose, sensor_trajectory
+from magfg.studies.configurations import run_configurations
 
 
 def _field_components(position, epm_position, moment_vector):
@@ -154,15 +154,18 @@ class Scenario:
                 )
 
 
-def make_scenario(rig, n_epms, block, n_blocks, n_poses, seed, motion=None, errors="none", motion_start=0.0):
-    """Random poses (``random_pose``), one random EPM path and one error draw, from ``seed``.
+def make_scenario(rig, n_epms, block, n_blocks, n_poses, seed, motion=None, errors="none", motion_start=0.0,
+                  paths="smooth"):
+    """Random poses (``random_pose``), random EPM configurations and one error draw, from ``seed``.
 
     ``seed`` is an int or a sequence of ints (numpy ``SeedSequence`` entropy). Poses,
     EPM path, sensor motion, rig errors and noise come from separate streams, so the
     same seed gives the same start poses whatever the EPM count, block size or motion.
     The sensors stay at their start poses until ``motion_start`` s, then follow
     ``motion`` (a ``MotionSpec``; static by default) with its clock starting there; the
-    run lasts n_blocks × block samples at the rig's rate.
+    run lasts n_blocks × block samples at the rig's rate. ``paths`` ("smooth" or
+    "independent", ``magfg.studies.configurations.PATHS``) is the model of the EPM
+    configurations: one smooth random path, or an independent draw per sample.
     """
     if block < 1 or n_blocks < 1 or n_poses < 1:
         raise ValueError(f"need block, n_blocks and n_poses >= 1, got {block}, {n_blocks}, {n_poses}")
@@ -175,7 +178,7 @@ def make_scenario(rig, n_epms, block, n_blocks, n_poses, seed, motion=None, erro
     starts = [random_pose(rig, pose_rng) for _ in range(n_poses)]
     rotation = np.array([r for r, _ in starts])
     position = np.array([p for _, p in starts])
-    epm_position, epm_axis = random_epm_paths(rig, n_epms, n_samples, rig.rate, path_rng)
+    epm_position, epm_axis = run_configurations(rig, paths, n_epms, n_samples, path_rng)
     if motion.kind != "static":
         t = np.maximum(np.arange(n_samples) / rig.rate - motion_start, 0.0)
         paths = [sensor_trajectory(t, r, p, motion, motion_rng) for r, p in starts]

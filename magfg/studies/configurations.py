@@ -6,6 +6,9 @@ Two models, both on the rig's EPM motion planes:
 - ``independent``: n configurations drawn independently, each EPM centre uniform on its
   plane square and its magnetisation axis uniform on the sphere.
 Positions (..., n, m, 3) in m and unit axes (..., n, m, 3), world frame.
+
+The observer studies' ``--paths`` picks the model of a simulated run's EPM configurations,
+one per sample: ``smooth`` (the ``path`` model over the whole run) or ``independent``.
 """
 
 import numpy as np
@@ -13,6 +16,7 @@ import numpy as np
 from magfg.sim.epm_paths import plane_frames, random_epm_paths
 
 MODELS = ("path", "independent")
+PATHS = {"smooth": "path", "independent": "independent"}  # --paths name -> model
 
 
 def independent_configurations(rig, n_epms, n, rng):
@@ -32,3 +36,15 @@ def configurations(rig, model, n_epms, n, rng):
     if model == "independent":
         return independent_configurations(rig, n_epms, n, rng)
     raise ValueError(f"unknown configuration model {model!r}; choose one of {MODELS}")
+
+
+def check_paths(paths):
+    """``paths`` if it is a ``PATHS`` name, else a ValueError naming the choices."""
+    if paths not in PATHS:
+        raise ValueError(f"unknown EPM paths {paths!r}; choose one of {', '.join(PATHS)}")
+    return paths
+
+
+def run_configurations(rig, paths, n_epms, n, rng):
+    """The n EPM configurations of a simulated run, one per sample, from ``paths`` (a ``PATHS`` name)."""
+    return configurations(rig, PATHS[check_paths(paths)], n_epms, n, rng)

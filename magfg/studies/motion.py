@@ -26,6 +26,7 @@ from magfg.core.metrics import CONVERGED_STEPS
 from magfg.core.rig import load_rig
 from magfg.sim.sensor_motion import MotionSpec
 from magfg.studies.batched_sim import make_scenario
+from magfg.studies.configurations import check_paths
 from magfg.studies.parallel import Execution, run_chunks
 from magfg.studies.report import PAPER_STYLE, StudyOutput, figure, percent, yes_no
 from magfg.studies.runs import SMOOTHER_PATIENCE, Traces, finite_median, run_ekf, run_smoother, smoother_class
@@ -48,6 +49,7 @@ class Params:
     smoother_poses: int = 3
     smoother_lag: float | None = None  # s; None: the smoother's default
     errors: str = "none"
+    paths: str = "smooth"  # EPM configurations: "smooth" arm paths or "independent" draws
     seed: int = 0
 
 
@@ -68,6 +70,7 @@ def cases(params):
 
 
 def _check(params, rig):
+    check_paths(params.paths)
     window_start = (params.iterations - CONVERGED_STEPS) * params.block / rig.rate  # s
     longest = max((d for _, durations in params.spikes for d in durations), default=0.0)
     if params.iterations <= CONVERGED_STEPS:
@@ -77,17 +80,19 @@ def _check(params, rig):
                          f"start {params.motion_start:g} s + {longest:g} s is too late; run more iterations")
 
 
-def _scenario(rig, motion, poses, iterations, n_epms, block, seed, errors, motion_start):
+def _scenario(rig, motion, poses, iterations, n_epms, block, seed, errors, motion_start, paths):
     return make_scenario(rig, n_epms, block, iterations, poses, seed=seed, motion=motion, errors=errors,
-                         motion_start=motion_start)
+                         motion_start=motion_start, paths=paths)
 
 
-def _ekf_case(rig, motion, poses, iterations, n_epms, block, seed, errors, motion_start):
-    return run_ekf(rig, _scenario(rig, motion, poses, iterations, n_epms, block, seed, errors, motion_start)).outcome()
+def _ekf_case(rig, motion, poses, iterations, n_epms, block, seed, errors, motion_start, paths):
+    return run_ekf(rig, _scenario(rig, motion, poses, iterations, n_epms, block, seed, errors, motion_start,
+                                  paths)).outcome()
 
 
-def _smoother_case(rig, motion, poses, iterations, n_epms, block, seed, errors, motion_start, smoother_poses, lag):
-    scenario = _scenario(rig, motion, poses, iterations, n_epms, block, seed, errors, motion_start)
+def _smoother_case(rig, motion, poses, iterations, n_epms, block, seed, errors, motion_start, paths, smoother_poses,
+                   lag):
+    scenario = _scenario(rig, motion, poses, iterations, n_epms, block, seed, errors, motion_start, paths)
     return Traces.concatenate([run_smoother(rig, scenario, pose, lag) for pose in range(smoother_poses)]).outcome()
 
 
@@ -134,7 +139,7 @@ def run(params, out_dir, execution=None, rig=None):
     _check(params, rig)
     listed = cases(params)
     base = dict(rig=rig, poses=params.poses, iterations=params.iterations, n_epms=params.n_epms, block=params.block,
-                seed=params.seed, errors=params.errors, motion_start=params.motion_start)
+                seed=params.seed, errors=params.errors, motion_start=params.motion_start, paths=params.paths)
     start_block = int(params.motion_start * rig.rate // params.block)
     results = {"ekf": _effects(run_chunks(_ekf_case, [dict(base, motion=m) for _, _, m in listed], execution,
                                           desc="motion EKF"), listed, start_block)}
@@ -250,7 +255,7 @@ def _write_report(output, summary, params):
     sections = [
         ("Method", f"""
 {params.poses} random start poses (EKF; the smoother on the first {params.smoother_poses}), m = {params.n_epms},
-n = {params.block}, {params.iterations} EKF iterations ({params.iterations * params.block / summary['rate']:g} s at {summary['rate']:g} Hz); every motion
+n = {params.block}, EPM configurations `{params.paths}`, {params.iterations} EKF iterations ({params.iterations * params.block / summary['rate']:g} s at {summary['rate']:g} Hz); every motion
 begins at {params.motion_start:g} s (see below). Values: linear drift in mm/s, angular drift in °/s, spike duration in s.
 "settled": within the paper's tolerance of the moving truth over the last 150 steps; "kept": settled
 among the reference poses (static baseline: converged before {params.motion_start:g} s and settled at the end;

@@ -2,7 +2,8 @@
 
 For each number of EPMs m and block size n, the paper's EKF starts from T0 = I at the
 same random static poses (uniform in the workspace, uniform orientation) with one random
-EPM path per (m, n). Speed is n·k, the EPM configurations used until the paper's
+set of EPM configurations per (m, n): a smooth arm path, or with ``paths = "independent"`` an
+independent draw per sample (``magfg.studies.configurations``). Speed is n·k, the EPM configurations used until the paper's
 criterion holds (every axis within 5 mm and e_R < 0.1 for 150 consecutive steps). Each
 (m, n) runs ceil(budget / n) + 150 blocks, so every n gets the same configuration budget
 before the final 150-step window; a pose that has not converged by then counts as not
@@ -19,6 +20,7 @@ import numpy as np
 from magfg.core.metrics import CONVERGED_STEPS
 from magfg.core.rig import load_rig
 from magfg.studies.batched_sim import make_scenario
+from magfg.studies.configurations import check_paths
 from magfg.studies.parallel import Execution, run_chunks
 from magfg.studies.report import PAPER_STYLE, StudyOutput, figure, percent, yes_no
 from magfg.studies.runs import Traces, run_ekf, run_smoother, smoother_class, summarize
@@ -38,6 +40,7 @@ class Params:
     smoother_budget: int = 400  # the smoother's configuration budget (it converges within a few blocks)
     smoother_lag: float | None = None  # s; None: the smoother's default
     errors: str = "none"  # rig.toml error budget
+    paths: str = "smooth"  # EPM configurations: "smooth" arm paths or "independent" draws
     seed: int = 0
 
 
@@ -49,13 +52,13 @@ def blocks_for(budget, n):
     return math.ceil(budget / n) + CONVERGED_STEPS
 
 
-def _ekf_cell(rig, m, n, poses, blocks, seed, errors):
-    return run_ekf(rig, make_scenario(rig, m, n, blocks, poses, seed=seed, errors=errors)).outcome()
+def _ekf_cell(rig, m, n, poses, blocks, seed, errors, paths):
+    return run_ekf(rig, make_scenario(rig, m, n, blocks, poses, seed=seed, errors=errors, paths=paths)).outcome()
 
 
-def _smoother_cell(rig, m, n, poses, blocks, seed, errors, smoother_poses, smoother_blocks, lag):
+def _smoother_cell(rig, m, n, poses, blocks, seed, errors, paths, smoother_poses, smoother_blocks, lag):
     """The smoother on the first ``smoother_poses`` sensors of the EKF's scenario, same readings."""
-    scenario = make_scenario(rig, m, n, blocks, poses, seed=seed, errors=errors)
+    scenario = make_scenario(rig, m, n, blocks, poses, seed=seed, errors=errors, paths=paths)
     runs = [run_smoother(rig, scenario, pose, lag, smoother_blocks) for pose in range(smoother_poses)]
     return Traces.concatenate(runs).outcome()
 
@@ -91,11 +94,12 @@ def _claims(stats, params):
 def run(params, out_dir, execution=None, rig=None):
     """Run the observer sweep; writes summary.json, observer.png and report.md."""
     start = time.perf_counter()
+    check_paths(params.paths)
     execution = execution or Execution()
     rig = rig or load_rig()
     cells = [(m, n) for m in params.m_values for n in params.n_values]
     tasks = [dict(rig=rig, m=m, n=n, poses=params.poses, blocks=blocks_for(params.budget, n), seed=params.seed,
-                  errors=params.errors) for m, n in cells]
+                  errors=params.errors, paths=params.paths) for m, n in cells]
     outcomes = run_chunks(_ekf_cell, tasks, execution, desc="observer EKF")
     ekf = {cell: summarize(o, cell[1]) for cell, o in zip(cells, outcomes)}
     smoother = None
@@ -191,8 +195,8 @@ def _write_report(output, summary, ekf, smoother, params):
                                  for m in params.m_values), yes_no(all(v["converged_fraction"] == 1.0 for v in ekf.values()))))
     sections = [
         ("Method", f"""
-{params.poses} random static poses, the same for every (m, n); one random EPM path per (m, n) (rig.toml
-motion limits, 50 Hz); sensor noise and quantization, rig errors `{params.errors}`; the paper's EKF
+{params.poses} random static poses, the same for every (m, n); EPM configurations `{params.paths}`: one random
+{"smooth arm path (rig.toml motion limits)" if params.paths == "smooth" else "independent draw per sample"} per (m, n), 50 Hz; sensor noise and quantization, rig errors `{params.errors}`; the paper's EKF
 (magfg.estimators.ekf.BatchedEKF, Table I covariances) from T0 = I. Blocks per n: {summary['blocks_per_n']}.
 Mean and median n·k are over converged poses only; the converged fraction says how many that is."""),
         ("EKF: mean n·k (EPM configurations)", _markdown_table(ekf, params, "mean_configurations", lambda v: f"{v:.0f}")),

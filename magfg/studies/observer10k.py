@@ -1,16 +1,19 @@
 """The 10,000-pose study (paper Sec. III-C, Fig. sim_results_10k): m = 2 EPMs, n = 20.
 
 The paper's EKF from T0 = I at random static poses (uniform in the workspace, uniform
-orientation), in chunks of poses that share one random EPM path each. Reported: error
+orientation), in chunks of poses that share one set of random EPM configurations each:
+one smooth arm path, or with ``paths = "independent"`` an independent draw per sample
+(``magfg.studies.configurations``). Reported: error
 traces over iterations (a subsample plus percentile bands), histograms of the
 convergence step in position (every axis within 5 mm for 150 steps) and orientation
 (e_R < 0.1 for 150 steps), the fraction converged by the paper's criterion, and the
 fraction below 1 mm position error at the finish.
 
 The criterion needs 150 in-tolerance steps, so with K iterations only convergence by
-step K − 150 can be seen. Optional diagnostics rerun a subsample with (1) independent EPM
-configurations instead of a smooth path and (2) every sensor upright (true R = I), to
-show what drives the poses that do not converge.
+step K − 150 can be seen. Optional diagnostics rerun a subsample with (1) the other EPM
+path model and (2) every sensor upright (true R = I), to show what drives the poses that do
+not converge; the report sets both path models beside the paper's numbers. Main run and
+diagnostics go to the workers as one set of chunks.
 """
 
 import dataclasses
@@ -22,7 +25,7 @@ import numpy as np
 from magfg.core.metrics import CONVERGED_STEPS, CONVERGED_TRACE_ERROR, angle_error_deg
 from magfg.core.rig import load_rig
 from magfg.studies.batched_sim import make_scenario
-from magfg.studies.configurations import independent_configurations
+from magfg.studies.configurations import PATHS, check_paths
 from magfg.studies.parallel import Execution, run_chunks
 from magfg.studies.report import PAPER_STYLE, StudyOutput, figure, percent, yes_no
 from magfg.studies.runs import Traces, run_ekf
@@ -30,7 +33,8 @@ from magfg.studies.runs import Traces, run_ekf
 HELP = "The paper's 10,000-pose simulation (m = 2, n = 20): traces, convergence histograms, fraction below 1 mm."
 PAPER = {"converged_fraction": 1.0, "below_1mm_fraction": 0.950, "orientation_converged_before": 1000}
 BELOW = 1e-3  # m: the paper's "below 1 mm at finish"
-VARIANTS = ("independent configurations", "upright sensors (true R = I)")
+PATH_LABELS = {"smooth": "smooth arm paths", "independent": "independent configurations"}
+UPRIGHT = "upright sensors (true R = I)"
 ANGLE_BINS = (0, 30, 60, 90, 120, 150, 180)  # deg, start orientation error (angle of the true R from T0 = I)
 TRACES_SHOWN = 60
 
@@ -44,32 +48,37 @@ class Params:
     block: int = 20
     diagnostics: int = 300  # poses per diagnostic variant (0: none)
     errors: str = "none"
+    paths: str = "smooth"  # EPM configurations: "smooth" arm paths or "independent" draws
     seed: int = 0
 
 
 QUICK = Params(poses=60, iterations=200, chunk=30, diagnostics=30)
 
 
-def _variant(rig, scenario, variant, seed):
-    if variant == "independent configurations":
-        rng = np.random.default_rng([seed, 7])
-        position, axis = independent_configurations(rig, scenario.epm_moment.size, len(scenario.epm_position), rng)
-        return dataclasses.replace(scenario, epm_position=position, epm_axis=axis)
-    if variant == "upright sensors (true R = I)":
-        return dataclasses.replace(scenario, rotation=np.broadcast_to(np.eye(3), scenario.rotation.shape).copy())
-    return scenario
+def other_paths(paths):
+    """The path model the diagnostics compare with."""
+    return next(p for p in PATHS if p != paths)
 
 
-def _chunk(rig, poses, iterations, n_epms, block, seed, errors, variant=None):
+def variants(paths):
+    """Names of the diagnostic variants of a run on ``paths``: the other path model, upright sensors."""
+    return PATH_LABELS[other_paths(paths)], UPRIGHT
+
+
+def _chunk(rig, poses, iterations, n_epms, block, seed, errors, paths, upright=False):
     """One chunk: ``Traces`` and each sensor's start orientation error (deg) from T0 = I."""
-    scenario = _variant(rig, make_scenario(rig, n_epms, block, iterations, poses, seed=seed, errors=errors), variant, seed)
+    scenario = make_scenario(rig, n_epms, block, iterations, poses, seed=seed, errors=errors, paths=paths)
+    if upright:
+        scenario = dataclasses.replace(scenario, rotation=np.broadcast_to(np.eye(3), scenario.rotation.shape).copy())
     return {"traces": run_ekf(rig, scenario), "start_angle_deg": angle_error_deg(scenario.rotation, np.eye(3))}
 
 
-def _tasks(rig, params, poses, iterations, variant=None):
+def _tasks(rig, params, poses, paths, upright=False):
+    """Chunks of ``poses`` poses; chunk i has seed [seed, i] whatever the variant (same poses, same EPM seeds)."""
     sizes = [min(params.chunk, poses - start) for start in range(0, poses, params.chunk)]
-    return [dict(rig=rig, poses=size, iterations=iterations, n_epms=params.n_epms, block=params.block,
-                 seed=[params.seed, index], errors=params.errors, variant=variant) for index, size in enumerate(sizes)]
+    return [dict(rig=rig, poses=size, iterations=params.iterations, n_epms=params.n_epms, block=params.block,
+                 seed=[params.seed, index], errors=params.errors, paths=paths, upright=upright)
+            for index, size in enumerate(sizes)]
 
 
 def _gather(results):
@@ -83,30 +92,56 @@ def _by_angle(converged, angle):
             for i in range(len(bins) - 1)}
 
 
+def _headline(traces, orientation_limit):
+    """The paper's three numbers for ``Traces``: converged, below 1 mm at finish, orientation converged in time."""
+    steps = traces.convergence()
+    return {"poses": int(len(traces.diverged)),
+            "converged_fraction": float((steps["both"] > 0).mean()),
+            "below_1mm_fraction": float((traces.position_error[:, -1] < BELOW).mean()),
+            "orientation_converged_before_fraction": float(
+                ((steps["orientation"] > 0) & (steps["orientation"] < orientation_limit)).mean())}
+
+
 def run(params, out_dir, execution=None, rig=None):
     """Run the 10k study; writes summary.json, observer10k.png, observer10k_why.png, report.md."""
     if params.iterations <= CONVERGED_STEPS:
         raise ValueError(f"iterations must exceed the criterion's {CONVERGED_STEPS} steps, got {params.iterations}")
     if params.poses < 1 or params.chunk < 1:
         raise ValueError(f"poses and chunk must be at least 1, got {params.poses} and {params.chunk}")
+    check_paths(params.paths)
     execution = execution or Execution()
     rig = rig or load_rig()
     start = time.perf_counter()
-    traces, start_angle = _gather(run_chunks(_chunk, _tasks(rig, params, params.poses, params.iterations), execution,
-                                             desc=f"observer10k ({params.poses} poses)"))
+    count = min(max(params.diagnostics, 0), params.poses)  # poses per diagnostic variant
+    groups = {"main": _tasks(rig, params, params.poses, params.paths)}
+    if count:
+        other, upright = variants(params.paths)
+        groups[other] = _tasks(rig, params, count, other_paths(params.paths))
+        groups[upright] = _tasks(rig, params, count, params.paths, upright=True)
+    results = run_chunks(_chunk, [task for tasks in groups.values() for task in tasks], execution,
+                         desc=f"observer10k ({params.poses} poses" + (f", diagnostics 2 × {count})" if count else ")"))
+    gathered, offset = {}, 0
+    for name, tasks in groups.items():
+        gathered[name] = _gather(results[offset:offset + len(tasks)])
+        offset += len(tasks)
     seconds = time.perf_counter() - start
+    traces, start_angle = gathered["main"]
     outcome = traces.outcome()
     steps = traces.convergence()
     converged = steps["both"] > 0
     below = traces.position_error[:, -1] < BELOW
     detectable = params.iterations - CONVERGED_STEPS + 1  # latest convergence step the criterion can see
     orientation_limit = min(PAPER["orientation_converged_before"], detectable)
-    diagnostics = _diagnostics(rig, params, execution, converged, start_angle)
+    diagnostics = _diagnostics(params, gathered, converged, start_angle, count)
+    by_paths = {params.paths: _headline(traces, orientation_limit)}
+    if count:
+        by_paths[other_paths(params.paths)] = _headline(gathered[variants(params.paths)[0]][0], orientation_limit)
     output = StudyOutput(out_dir)
     _plot(output, traces, steps, params)
-    _plot_why(output, diagnostics)
+    _plot_why(output, diagnostics, params.paths)
     summary = {
         "study": "observer10k",
+        "paths": params.paths,
         "poses": params.poses,
         "iterations": params.iterations,
         "converged_fraction": float(converged.mean()),
@@ -116,7 +151,8 @@ def run(params, out_dir, execution=None, rig=None):
         "position_converged_fraction": float((steps["position"] > 0).mean()),
         "orientation_converged_fraction": float((steps["orientation"] > 0).mean()),
         "orientation_converged_before": orientation_limit,
-        "orientation_converged_before_fraction": float(((steps["orientation"] > 0) & (steps["orientation"] < orientation_limit)).mean()),
+        "orientation_converged_before_fraction": by_paths[params.paths]["orientation_converged_before_fraction"],
+        "by_paths": by_paths,
         "latest_detectable_step": detectable,
         "convergence_step_percentiles": {
             kind: (dict(zip(("50", "90", "99", "100"), np.percentile(s[s > 0], [50, 90, 99, 100]))) if np.any(s > 0) else None)
@@ -134,19 +170,20 @@ def run(params, out_dir, execution=None, rig=None):
     return summary
 
 
-def _diagnostics(rig, params, execution, converged, start_angle):
+def baseline_name(paths):
+    return f"baseline ({PATH_LABELS[paths]}, random orientation)"
+
+
+def _diagnostics(params, gathered, converged, start_angle, count):
     """Converged fraction by start orientation error, and on the two variants (same poses, same seeds)."""
     out = {"converged_by_start_angle": _by_angle(converged, start_angle)}
-    count = min(params.diagnostics, params.poses)
     if count <= 0:
         return out
     out["subsample_poses"] = count
-    # The variants' chunks repeat the first chunks' seeds: same start poses and EPM paths.
-    out["baseline (smooth path, random orientation)"] = float(converged[:count].mean())
-    for variant in VARIANTS:
-        traces, _ = _gather(run_chunks(_chunk, _tasks(rig, params, count, params.iterations, variant), execution,
-                                       desc=f"observer10k diagnostic: {variant}"))
-        out[variant] = float((traces.convergence()["both"] > 0).mean())
+    # The variants' chunks repeat the first chunks' seeds: same start poses and EPM seeds.
+    out[baseline_name(params.paths)] = float(converged[:count].mean())
+    for variant in variants(params.paths):
+        out[variant] = float((gathered[variant][0].convergence()["both"] > 0).mean())
     return out
 
 
@@ -204,7 +241,7 @@ def _plot(output, traces, steps, params):
     output.save_figure(fig, "observer10k")
 
 
-def _plot_why(output, diagnostics):
+def _plot_why(output, diagnostics, paths):
     fig, (left, right) = figure(1, 2, width=11.0, height=4.2)
     by_angle = {k: v for k, v in diagnostics["converged_by_start_angle"].items() if v is not None}
     left.bar(range(len(by_angle)), list(by_angle.values()), color="tab:blue")
@@ -215,7 +252,7 @@ def _plot_why(output, diagnostics):
     left.set_ylim(0, 1.05)
     left.set_title("(a) converged fraction by start orientation error", fontsize=10)
     left.legend(fontsize=8, loc="lower left")
-    names = [k for k in ("baseline (smooth path, random orientation)", *VARIANTS) if k in diagnostics]
+    names = [k for k in (baseline_name(paths), *variants(paths)) if k in diagnostics]
     if names:
         right.bar(range(len(names)), [diagnostics[k] for k in names], color=["tab:blue", "tab:green", "tab:orange"][:len(names)])
         right.set_xticks(range(len(names)), [k.replace(" (", "\n(") for k in names], fontsize=8)
@@ -229,14 +266,17 @@ def _plot_why(output, diagnostics):
 
 def _write_report(output, s, params):
     limit = s["orientation_converged_before"]
-    comparison = [
-        ("poses converged (paper's criterion)", percent(PAPER["converged_fraction"]), percent(s["converged_fraction"]),
-         yes_no(s["converged_fraction"] >= PAPER["converged_fraction"])),
-        ("position error below 1 mm at finish", percent(PAPER["below_1mm_fraction"]), percent(s["below_1mm_fraction"]),
-         yes_no(s["below_1mm_fraction"] >= PAPER["below_1mm_fraction"])),
-        (f"orientation converged before {limit} iterations", "100 % (before 1000)",
-         percent(s["orientation_converged_before_fraction"]), yes_no(s["orientation_converged_before_fraction"] >= 1.0)),
-    ]
+    comparison = []
+    for paths, h in s["by_paths"].items():
+        which = f"{PATH_LABELS[paths]}, {h['poses']} poses" + ("" if paths == s["paths"] else " (diagnostic subsample)")
+        comparison += [
+            (f"poses converged (paper's criterion); {which}", percent(PAPER["converged_fraction"]),
+             percent(h["converged_fraction"]), yes_no(h["converged_fraction"] >= PAPER["converged_fraction"])),
+            (f"position error below 1 mm at finish; {which}", percent(PAPER["below_1mm_fraction"]),
+             percent(h["below_1mm_fraction"]), yes_no(h["below_1mm_fraction"] >= PAPER["below_1mm_fraction"])),
+            (f"orientation converged before {limit} iterations; {which}", "100 % (before 1000)",
+             percent(h["orientation_converged_before_fraction"]), yes_no(h["orientation_converged_before_fraction"] >= 1.0)),
+        ]
     steps = "; ".join(f"{kind} " + ("–" if q is None else "/".join(f"{v:.0f}" for v in q.values()))
                       for kind, q in s["convergence_step_percentiles"].items())
     d = s["diagnostics"]
@@ -244,11 +284,12 @@ def _write_report(output, s, params):
     angles = ", ".join(f"{k}: {'–' if v is None else percent(v)}" for k, v in d["converged_by_start_angle"].items())
     sections = [
         ("Method", f"""
-{s['poses']} random static poses in chunks of {params.chunk} (one random EPM path per chunk), m = {params.n_epms},
+{s['poses']} random static poses in chunks of {params.chunk} (EPM configurations: {PATH_LABELS[params.paths]}, one
+random set per chunk), m = {params.n_epms},
 n = {params.block}, K = {s['iterations']} EKF iterations, sensor noise and quantization, rig errors
 `{params.errors}`, the paper's EKF from T0 = I. Convergence by step {s['latest_detectable_step']} is detectable
-(the criterion needs 150 steps after it). Wall time {s['seconds']:.1f} s for the {s['poses']} poses
-({s['seconds_total']:.1f} s with diagnostics)."""),
+(the criterion needs 150 steps after it). Wall time {s['seconds']:.1f} s for the {s['poses']} poses and the
+diagnostics ({s['seconds_total']:.1f} s with figures and report)."""),
         ("Headline numbers", f"""
 - converged (paper's criterion): {percent(s['converged_fraction'])}; diverged (EKF gave up): {percent(s['diverged_fraction'])}
 - below 1 mm at finish: {percent(s['below_1mm_fraction'])} of all poses, {percent(s['below_1mm_fraction_of_converged'] or 0.0)} of the converged
