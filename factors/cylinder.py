@@ -28,7 +28,8 @@ so loses about log10((r/R)³) digits far away (against 50-digit arithmetic on th
 
 Implementation: one numba kernel (compiled on first use, cached on disk) loops over the
 (point, EPM) pairs, each cel running its own cel_steps(kc); numpy only broadcasts the
-inputs before it and Python raises the errors after it.
+inputs before it (as views: EPM states shared by many points are not copied) and Python
+raises the errors after it.
 """
 
 import math
@@ -139,52 +140,54 @@ def _axial_field(rho, z, h):
 
 @numba.njit(cache=True)
 def _field_kernel(position, epm_position, epm_axis, epm_moment, radius, length):
-    """Summed field and gradient of flat (point, EPM) pairs, skipping pairs inside a magnet.
+    """Summed field and gradient of (point, EPM) pairs over a 2-D batch (A, B), skipping pairs inside a magnet.
 
-    position (n, 3) m; epm_position, epm_axis (n, m, 3); epm_moment, radius, length (n, m).
-    Returns field (n, 3) T, gradient (n, 3, 3) T/m, inside (n,) bool (the point is inside or
-    on at least one magnet: its sums lack those magnets), the first inside pair as
-    (count of inside pairs, ρ, z, h in radii), and a status code (_OK, _ZERO_AXIS, _NON_FINITE).
+    position (A, B, 3) m; epm_position, epm_axis (A, B, m, 3); epm_moment, radius, length
+    (A, B, m); any strides, so broadcast inputs need no copies. Returns field (A, B, 3) T,
+    gradient (A, B, 3, 3) T/m, inside (A, B) bool (the point is inside or on at least one
+    magnet: its sums lack those magnets), the first inside pair as (count of inside pairs,
+    ρ, z, h in radii), and a status code (_OK, _ZERO_AXIS, _NON_FINITE).
     """
-    n, m = epm_moment.shape
-    field = np.zeros((n, 3))
-    gradient = np.zeros((n, 3, 3))
-    inside = np.zeros(n, dtype=np.bool_)
+    n_a, n_b, m = epm_moment.shape
+    field = np.zeros((n_a, n_b, 3))
+    gradient = np.zeros((n_a, n_b, 3, 3))
+    inside = np.zeros((n_a, n_b), dtype=np.bool_)
     first_inside = np.zeros(4)
     status = _OK
     r, axis, w, u = np.empty(3), np.empty(3), np.empty(3), np.zeros((3, 3))
-    for i in range(n):
+    for i in range(n_a * n_b):
+        a, b = divmod(i, n_b)
         u[:] = 0.0
         trace_part = 0.0
         for j in range(m):
-            axis_norm = math.sqrt(epm_axis[i, j, 0] ** 2 + epm_axis[i, j, 1] ** 2 + epm_axis[i, j, 2] ** 2)
+            axis_norm = math.sqrt(epm_axis[a, b, j, 0] ** 2 + epm_axis[a, b, j, 1] ** 2 + epm_axis[a, b, j, 2] ** 2)
             if axis_norm == 0.0:
                 return field, gradient, inside, first_inside, _ZERO_AXIS
-            R = radius[i, j]
+            R = radius[a, b, j]
             z = 0.0
             for k in range(3):
-                r[k] = (position[i, k] - epm_position[i, j, k]) / R
-                axis[k] = epm_axis[i, j, k] / axis_norm
+                r[k] = (position[a, b, k] - epm_position[a, b, j, k]) / R
+                axis[k] = epm_axis[a, b, j, k] / axis_norm
                 z += r[k] * axis[k]
             rho2 = 0.0
             for k in range(3):
                 w[k] = r[k] - z * axis[k]  # the ρ vector (radii), made ρ̂ below
                 rho2 += w[k] * w[k]
             rho = math.sqrt(rho2)
-            h = 0.5 * length[i, j] / R
+            h = 0.5 * length[a, b, j] / R
             if rho <= 1.0 + SURFACE_MARGIN and abs(z) <= h + SURFACE_MARGIN:
                 if first_inside[0] == 0.0:
                     first_inside[1], first_inside[2], first_inside[3] = rho, z, h
                 first_inside[0] += 1.0
-                inside[i] = True
+                inside[a, b] = True
                 continue
             br_over_rho, bz, dz_br, dz_bz, finite = _axial_field(rho, z, h)
             if not finite:
                 status = _NON_FINITE
             # J = μ0 m / (π R² L) in T, and J / R for the gradient.
-            polarization = (4.0 * MU0_OVER_4PI) * epm_moment[i, j] * axis_norm / (R * R * length[i, j])
+            polarization = (4.0 * MU0_OVER_4PI) * epm_moment[a, b, j] * axis_norm / (R * R * length[a, b, j])
             for k in range(3):
-                field[i, k] += polarization * (br_over_rho * w[k] + bz * axis[k])
+                field[a, b, k] += polarization * (br_over_rho * w[k] + bz * axis[k])
             # dB/dp = (J/R) [B_ρ/ρ I + (∂zBz − B_ρ/ρ) a aᵀ + (∂ρBρ − B_ρ/ρ) w wᵀ + ∂zBρ (w aᵀ + a wᵀ)],
             # w = ρ̂, ∂ρBρ = −∂zBz − B_ρ/ρ; summed as U + Uᵀ + c I with
             # U = a (½α a + ∂zBρ w)ᵀ + w (½β w)ᵀ, exactly symmetric.
@@ -201,8 +204,8 @@ def _field_kernel(position, epm_position, epm_axis, epm_moment, radius, length):
             trace_part += scale * br_over_rho
         for k in range(3):
             for l in range(3):
-                gradient[i, k, l] = u[k, l] + u[l, k]
-            gradient[i, k, k] += trace_part
+                gradient[a, b, k, l] = u[k, l] + u[l, k]
+            gradient[a, b, k, k] += trace_part
     return field, gradient, inside, first_inside, status
 
 
@@ -227,15 +230,6 @@ def summed_cylinder_field_world(position, epm_position, epm_axis, epm_moment, ra
     return _summed_field(position, epm_position, epm_axis, epm_moment, *_check_geometry(radius, length))
 
 
-def _flat(array, shape):
-    """``array`` broadcast to ``shape`` as a C-contiguous float array (itself if it already is one)."""
-    if array.shape == shape and array.flags.c_contiguous:
-        return array
-    out = np.empty(shape)
-    out[...] = array
-    return out
-
-
 def _summed_field(position, epm_position, epm_axis, epm_moment, radius, length, inside="raise"):
     """``summed_cylinder_field_world`` with radius and length already checked; ``inside`` as in
     ``CylinderField``."""
@@ -245,15 +239,19 @@ def _summed_field(position, epm_position, epm_axis, epm_moment, radius, length, 
     epm_moment = np.asarray(epm_moment, dtype=float)
     shape = np.broadcast(position[..., None, 0], epm_position[..., 0], epm_axis[..., 0], epm_moment, radius,
                          length).shape  # (..., m)
-    batch, m = shape[:-1], shape[-1]
-    pairs = (math.prod(batch), m)
-    flat_position = _flat(position, batch + (3,)).reshape(pairs[0], 3)
-    flat_epm_position = _flat(epm_position, shape + (3,)).reshape(pairs + (3,))
-    flat_axis = _flat(epm_axis, shape + (3,)).reshape(pairs + (3,))
-    flat_moment = _flat(epm_moment, shape).reshape(pairs)
+    batch = shape[:-1]
+    # The kernel's 2-D batch (all but the last batch axis, the last one), e.g. (poses, samples):
+    # broadcast views, copied only where leading batch axes cannot merge.
+    rows, columns = (math.prod(batch[:-1]), batch[-1]) if batch else (1, 1)
+
+    def view(array, full_shape):
+        return np.broadcast_to(array, full_shape).reshape((rows, columns) + full_shape[len(batch):])
+
+    batch_position = view(position, batch + (3,))
+    batch_epm_position, batch_axis = view(epm_position, shape + (3,)), view(epm_axis, shape + (3,))
+    batch_moment = view(epm_moment, shape)
     field, gradient, inside_point, first_inside, status = _field_kernel(
-        flat_position, flat_epm_position, flat_axis, flat_moment,
-        _flat(radius, shape).reshape(pairs), _flat(length, shape).reshape(pairs))
+        batch_position, batch_epm_position, batch_axis, batch_moment, view(radius, shape), view(length, shape))
     if status == _ZERO_AXIS:
         raise ValueError("an EPM magnetisation axis is the zero vector")
     if first_inside[0] and inside == "raise":
@@ -267,8 +265,8 @@ def _summed_field(position, epm_position, epm_axis, epm_moment, radius, length, 
         raise ValueError("field requested at a non-finite position")
     if first_inside[0]:
         field[inside_point], gradient[inside_point] = summed_field_world(
-            flat_position[inside_point], flat_epm_position[inside_point], flat_axis[inside_point],
-            flat_moment[inside_point])
+            batch_position[inside_point], batch_epm_position[inside_point], batch_axis[inside_point],
+            batch_moment[inside_point])
     return field.reshape(batch + (3,)), gradient.reshape(batch + (3, 3))
 
 
