@@ -66,11 +66,15 @@ def variants(paths):
 
 
 def _chunk(rig, poses, iterations, n_epms, block, seed, errors, paths, upright=False):
-    """One chunk: ``Traces`` and each sensor's start orientation error (deg) from T0 = I."""
+    """One chunk: ``Traces``, each sensor's start orientation error (deg) from T0 = I, and the
+    chunk's CPU seconds (its worker's process time)."""
+    cpu = time.process_time()
     scenario = make_scenario(rig, n_epms, block, iterations, poses, seed=seed, errors=errors, paths=paths)
     if upright:
         scenario = dataclasses.replace(scenario, rotation=np.broadcast_to(np.eye(3), scenario.rotation.shape).copy())
-    return {"traces": run_ekf(rig, scenario), "start_angle_deg": angle_error_deg(scenario.rotation, np.eye(3))}
+    traces = run_ekf(rig, scenario)
+    return {"traces": traces, "start_angle_deg": angle_error_deg(scenario.rotation, np.eye(3)),
+            "cpu_seconds": time.process_time() - cpu}
 
 
 def _tasks(rig, params, poses, paths, upright=False):
@@ -163,6 +167,7 @@ def run(params, out_dir, execution=None, rig=None):
         "paper": PAPER,
         "params": dataclasses.asdict(params),
         "seconds": seconds,
+        "chunk_cpu_seconds": float(sum(r["cpu_seconds"] for r in results)),
         "seconds_total": time.perf_counter() - start,
     }
     output.write_summary(summary)
