@@ -46,6 +46,7 @@ SURFACE_MARGIN = 1e-9  # radii; closer than this to a magnet's surface (or insid
 CEL_TOLERANCE = 1e-8
 # Kernel status codes (the kernel cannot raise with a message; Python does, from these).
 _OK, _ZERO_AXIS, _NON_FINITE = 0, 1, 2
+_COPY_LIMIT = 10_000  # entries: inputs broadcast to at most this size are copied, larger ones viewed
 
 
 class InsideMagnetError(SingularFieldError):
@@ -241,11 +242,17 @@ def _summed_field(position, epm_position, epm_axis, epm_moment, radius, length, 
                          length).shape  # (..., m)
     batch = shape[:-1]
     # The kernel's 2-D batch (all but the last batch axis, the last one), e.g. (poses, samples):
-    # broadcast views, copied only where leading batch axes cannot merge.
+    # broadcast views, copied only where leading batch axes cannot merge, or where a copy is
+    # cheaper than numpy's broadcast_to (~10 µs a call).
     rows, columns = (math.prod(batch[:-1]), batch[-1]) if batch else (1, 1)
 
     def view(array, full_shape):
-        return np.broadcast_to(array, full_shape).reshape((rows, columns) + full_shape[len(batch):])
+        if math.prod(full_shape) <= _COPY_LIMIT:
+            full = np.empty(full_shape)
+            full[...] = array
+        else:
+            full = np.broadcast_to(array, full_shape)
+        return full.reshape((rows, columns) + full_shape[len(batch):])
 
     batch_position = view(position, batch + (3,))
     batch_epm_position, batch_axis = view(epm_position, shape + (3,)), view(epm_axis, shape + (3,))
