@@ -408,19 +408,23 @@ def test_kernel_matches_the_numpy_formulas_over_broadcast_shapes(rng, case):
 
 
 def test_broadcast_inputs_give_the_per_point_answer_bit_for_bit():
-    """Points (P, 1, 3) against EPM states (n, m, 3) shared by all of them (passed as views, not
-    copies), and a 3-D batch whose leading axes must be copied, equal one call per point."""
+    """Points (P, 1, 3) against EPM states (n, m, 3) shared by all of them, large enough to be passed
+    as broadcast views, small (copied), and a 3-D batch whose leading axes must be merged, all
+    equal one call per point."""
     rng = np.random.default_rng(11)
-    points = rng.uniform(-0.1, 0.1, size=(4, 1, 3))
+    points = rng.uniform(-0.1, 0.1, size=(2000, 1, 3))
     centres = rng.uniform(0.2, 0.3, size=(5, 2, 3)) * rng.choice([-1.0, 1.0], size=(5, 2, 3))
     axes = random_axes(rng, (5, 2))
-    field, gradient = CYLINDER(points, centres, axes, [MOMENT, 0.5 * MOMENT])
-    assert field.shape == (4, 5, 3) and gradient.shape == (4, 5, 3, 3)
-    deep_field, deep_gradient = CYLINDER(np.broadcast_to(points[:, None], (4, 3, 1, 3)), centres, axes,
-                                         [MOMENT, 0.5 * MOMENT])  # (4, 3, 5, ...)
-    for p in range(4):
+    moments = [MOMENT, 0.5 * MOMENT]
+    field, gradient = CYLINDER(points, centres, axes, moments)  # 2000 × 5 × 2 × 3 entries: views
+    small_field, small_gradient = CYLINDER(points[:3], centres, axes, moments)  # copies
+    deep_field, deep_gradient = CYLINDER(np.broadcast_to(points[:, None], (2000, 3, 1, 3)), centres, axes, moments)
+    assert field.shape == (2000, 5, 3) and gradient.shape == (2000, 5, 3, 3) and deep_field.shape == (2000, 3, 5, 3)
+    np.testing.assert_array_equal(small_field, field[:3])
+    np.testing.assert_array_equal(small_gradient, gradient[:3])
+    for p in range(0, 2000, 97):
         for k in range(5):
-            one_field, one_gradient = CYLINDER(points[p, 0], centres[k], axes[k], [MOMENT, 0.5 * MOMENT])
+            one_field, one_gradient = CYLINDER(points[p, 0], centres[k], axes[k], moments)
             np.testing.assert_array_equal(field[p, k], one_field)
             np.testing.assert_array_equal(gradient[p, k], one_gradient)
             np.testing.assert_array_equal(deep_field[p, :, k], np.broadcast_to(one_field, (3, 3)))
