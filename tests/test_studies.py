@@ -246,11 +246,10 @@ def test_study_command_runs_observability_and_checks_its_options(tmp_path):
         study_command.params_for(observer, parser.parse_args(["observer", "--out", "x", "--errors", "bogus"]), load_rig())
     overridden = study_command.params_for(observer10k, parser.parse_args(["observer10k", "--out", "x", "--poses", "7"]), load_rig())
     assert overridden.poses == 7 and overridden.iterations == observer10k.Params().iterations
-    for module in (observer, observer10k, motion):
-        name = module.__name__.rsplit(".", 1)[-1]
-        chosen = study_command.params_for(module, parser.parse_args([name, "--out", "x", "--paths", "independent"]),
-                                          load_rig())
-        assert chosen.paths == "independent"
-        assert study_command.params_for(module, parser.parse_args([name, "--out", "x"]), load_rig()).paths == "smooth"
+    for module, argv in ((observer, ["observer", "--out", "x", "--paths", "independent"]),
+                         (observer10k, ["observer10k", "--out", "x", "--paths", "independent"]),
+                         (motion, ["motion", "--out", "x", "--paths", "independent"])):
+        assert study_command.params_for(module, parser.parse_args(argv), load_rig()).paths == "independent"
+        assert study_command.params_for(module, parser.parse_args(argv[:3]), load_rig()).paths == "smooth"
     with pytest.raises(SystemExit):
         parser.parse_args(["observer", "--out", "x", "--paths", "straight"])

@@ -320,7 +320,7 @@ class PaperEKF:
     Starts at T0 = I with the paper's P0 unless told otherwise.
 
     Every block's estimate is judged (``magfg.estimators.quality``, ``EKF_GATE``): the
-    update's innovation χ² (ỹᵀR⁻¹ỹ over the block's rows, see ``BatchedEKF._record_fit``;
+    update's innovation χ² (ỹᵀR⁻¹ỹ over the block's rows, see ``BatchedEKF.update``;
     early estimates from T0 = I fail it, rightly), and the information of the block
     itself (HᵀR⁻¹H) plus what earlier well-fitting blocks gave, carried through the
     process noise Qn (the filter's own P also holds P0 and every update, right or wrong,
