@@ -158,31 +158,37 @@ def _hat_rows(H, x, first):
 
 
 @numba.njit(cache=True, error_model="numpy")
-def _update_kernel(rotation, position, covariance, active, process_noise, field_world, gradient_world, accel, mag,
-                   mag_valid, accel_valid, up_world, sample_weights, gravity_weights):
+def _update_kernel(rotation, position, covariance, diverged, process_noise, field_world, gradient_world, accel, mag,
+                   mag_valid, accel_valid, up_world, sample_weights, gravity_weights, last_epm_position):
     """The update of ``BatchedEKF.update`` after the field model, pose by pose.
 
-    rotation (P, 3, 3), position (P, 3) m, covariance (P, 6, 6); active (P,) bool: inactive
-    (frozen) poses are evaluated at R = I (their field was taken at a stand-in position) and
-    keep their state. field_world (P, n, 3) T and gradient_world (P, n, 3, 3) T/m at the
+    rotation (P, 3, 3), position (P, 3) m, covariance (P, 6, 6); diverged (P,) bool: frozen
+    poses are evaluated at R = I (their field was taken at a stand-in position) and keep
+    their state. field_world (P, n, 3) T and gradient_world (P, n, 3, 3) T/m at the
     estimate; accel (P, n, 3) m/s², mag (P, n, 3) T, sensor frame; valid masks (P, n);
-    up_world (3,); weights R⁻¹ of [|B|, B_x, B_y, B_z] (4,) and of [G_x, G_y, G_z] (3,).
+    up_world (3,); weights R⁻¹ of [|B|, B_x, B_y, B_z] (4,) and of [G_x, G_y, G_z] (3,);
+    last_epm_position (1 or P, m, 3) m, the EPM centres at the block's last sample.
     Returns the new rotation, position and covariance, the innovation χ² ỹᵀR⁻¹ỹ and its
-    row count (P,), and the block's own information HᵀR⁻¹H (P, 6, 6).
+    row count (P,), the block's own information HᵀR⁻¹H (P, 6, 6), and ``diverged`` with the
+    poses added whose new position is non-finite, beyond DIVERGENCE_RADIUS of the centre or
+    within MIN_EPM_DISTANCE of an EPM (NaN fails every comparison, and a non-finite rotation
+    always comes with a non-finite position: p' = p + R J_l v involves every entry of R and ξ).
     """
     n_poses, n = mag.shape[0], mag.shape[1]
     new_rotation, new_position = np.empty_like(rotation), np.empty_like(position)
     new_covariance, block_information = np.empty_like(covariance), np.empty_like(covariance)
     chi2, rows = np.empty(n_poses), np.zeros(n_poses, dtype=np.int64)
+    new_diverged = diverged.copy()
     information, prior, gradient = np.empty((6, 6)), np.empty((6, 6)), np.empty(6)
     L, M, C, X = np.empty((6, 6)), np.empty((6, 6)), np.empty((6, 6)), np.empty((6, 6))
     R, GR, Gs, b = np.empty((3, 3)), np.empty((3, 3)), np.empty((3, 3)), np.empty(3)
     H, residual = np.empty((4, 6)), np.empty(4)  # one sample's rows of H (or the gravity block's 3) and ỹ
     step, W, RJ = np.empty(6), np.empty((3, 3)), np.empty((3, 3))
     for p in range(n_poses):
+        active = not diverged[p]
         for i in range(3):
             for j in range(3):
-                R[i, j] = rotation[p, i, j] if active[p] else (1.0 if i == j else 0.0)
+                R[i, j] = rotation[p, i, j] if active else (1.0 if i == j else 0.0)
         information[:] = 0.0
         gradient[:] = 0.0
         total = 0.0
@@ -229,7 +235,7 @@ def _update_kernel(rotation, position, covariance, active, process_noise, field_
         for i in range(6):
             for j in range(i, 6):
                 block_information[p, i, j] = block_information[p, j, i] = information[i, j]
-        if not active[p]:
+        if not active:
             new_rotation[p], new_position[p], new_covariance[p] = rotation[p], position[p], covariance[p]
             continue
         for i in range(6):
@@ -242,7 +248,15 @@ def _update_kernel(rotation, position, covariance, active, process_noise, field_
                 s += new_covariance[p, i, j] * gradient[j]
             step[i] = s
         _retract(R, position[p], step, new_rotation[p], new_position[p], W, RJ)
-    return new_rotation, new_position, new_covariance, chi2, rows, block_information
+        x = new_position[p]
+        epms = last_epm_position[p if last_epm_position.shape[0] > 1 else 0]
+        closest = np.inf
+        for j in range(epms.shape[0]):
+            d0, d1, d2 = x[0] - epms[j, 0], x[1] - epms[j, 1], x[2] - epms[j, 2]
+            closest = min(closest, d0 * d0 + d1 * d1 + d2 * d2)
+        if not (closest >= MIN_EPM_DISTANCE**2 and x[0] * x[0] + x[1] * x[1] + x[2] * x[2] <= DIVERGENCE_RADIUS**2):
+            new_diverged[p] = True
+    return new_rotation, new_position, new_covariance, chi2, rows, block_information, new_diverged
 
 
 class BatchedEKF:
@@ -287,28 +301,20 @@ class BatchedEKF:
         n_poses, n = mag.shape[:2]
         mag_valid = np.ones((n_poses, n), dtype=bool) if mag_valid is None else np.asarray(mag_valid, dtype=bool)
         accel_valid = np.ones((n_poses, n), dtype=bool) if accel_valid is None else np.asarray(accel_valid, dtype=bool)
-        # Frozen (diverged) filters are evaluated at a harmless stand-in position, then left unchanged.
-        active = ~self.diverged
-        position = self.position if active.all() else np.where(active[:, None], self.position, 0.0)
+        # Frozen (diverged) filters are evaluated at a harmless stand-in position, then left unchanged;
+        # filters whose new estimate left the plausible region are frozen from now on.
+        diverged = self.diverged
+        position = np.where(diverged[:, None], 0.0, self.position) if diverged.any() else self.position
         field_world, gradient_world = self.field_model(position[:, None, :], epm_position, epm_axis,
                                                        self.epm_moment)  # (P, n, 3) T, (P, n, 3, 3) T/m
+        epm_position = np.asarray(epm_position, dtype=float)
+        last_epm_position = epm_position[..., -1, :, :].reshape(-1, *epm_position.shape[-2:])  # (1 or P, m, 3)
         c = np.ascontiguousarray
         (self.rotation, self.position, self.covariance, self.innovation_chi2, self.innovation_rows,
-         self.block_information) = _update_kernel(
-            c(self.rotation), c(self.position), c(self.covariance), active, self.process_noise, c(field_world),
-            c(gradient_world), c(accel, dtype=float), c(mag, dtype=float), c(mag_valid), c(accel_valid),
-            self.up_world, self._sample_weights, self._gravity_weights)
-        self._mark_diverged(epm_position)
-
-    def _mark_diverged(self, epm_position):
-        """Freeze filters whose position is non-finite, too far out, or at an EPM of the last sample."""
-        position = self.position
-        offsets = position[:, None, :] - epm_position[..., -1, :, :]  # (P, m, 3) m
-        closest = np.einsum("pmi,pmi->pm", offsets, offsets).min(axis=-1)
-        # NaN fails every comparison, so "ok" is false for a non-finite position. A non-finite
-        # rotation always comes with one: p' = p + R J_l v involves every entry of R and ξ.
-        ok = (closest >= MIN_EPM_DISTANCE**2) & (np.einsum("pi,pi->p", position, position) <= DIVERGENCE_RADIUS**2)
-        self.diverged |= ~ok
+         self.block_information, self.diverged) = _update_kernel(
+            c(self.rotation), c(self.position), c(self.covariance), c(diverged, dtype=bool), self.process_noise,
+            c(field_world), c(gradient_world), c(accel, dtype=float), c(mag, dtype=float), c(mag_valid), c(accel_valid),
+            self.up_world, self._sample_weights, self._gravity_weights, c(last_epm_position))
 
 
 class PaperEKF:
