@@ -24,7 +24,8 @@ DAMPING = 1e-6  # relative damping of the pseudo-inverse (J Jᵀ + λ tr(J Jᵀ)
 
 @dataclass(frozen=True)
 class ActuationConstraint:
-    """Field (3,) T, world frame, commanded at the robot; within ``angle`` rad and ``magnitude`` relative."""
+    """Field (3,) T, world frame, commanded at the robot (or (..., 3): one per problem of a batched planner);
+    within ``angle`` rad and ``magnitude`` relative."""
 
     field: np.ndarray
     angle: float = np.radians(5.0)
@@ -32,21 +33,27 @@ class ActuationConstraint:
 
     def __post_init__(self):
         field = np.asarray(self.field, dtype=float)
-        if field.shape != (3,) or not np.all(np.isfinite(field)) or not np.linalg.norm(field) > 0:
-            raise ValueError(f"the commanded field must be 3 finite numbers (T), not all zero, got {self.field!r}")
+        if field.ndim < 1 or field.shape[-1] != 3 or not np.all(np.isfinite(field)) or not np.all(np.linalg.norm(field, axis=-1) > 0):
+            raise ValueError(f"a commanded field must be 3 finite numbers (T), not all zero, got {self.field!r}")
         if not (0 < self.angle < np.pi and 0 < self.magnitude < 1):
             raise ValueError(f"tolerances must be 0 < angle < π rad and 0 < magnitude < 1, got {self.angle}, {self.magnitude}")
         object.__setattr__(self, "field", field)
 
-    def errors(self, field_world):
-        """Angle (...,) rad and relative magnitude error (...,) of fields (..., 3) T against the command."""
-        norm, target = np.linalg.norm(field_world, axis=-1), np.linalg.norm(self.field)
-        cos = np.einsum("...i,i->...", field_world, self.field) / np.maximum(norm * target, 1e-300)
+    def command(self, extra=0):
+        """The commanded field with ``extra`` axes inserted before the vector axis (batch, 1, …, 1, 3)."""
+        return self.field.reshape(self.field.shape[:-1] + (1,) * extra + (3,))
+
+    def errors(self, field_world, extra=0):
+        """Angle (...,) rad and relative magnitude error (...,) of fields (batch, ``extra`` axes, 3) T
+        against the command."""
+        command = self.command(extra)
+        norm, target = np.linalg.norm(field_world, axis=-1), np.linalg.norm(command, axis=-1)
+        cos = np.sum(field_world * command, axis=-1) / np.maximum(norm * target, 1e-300)
         return np.arccos(np.clip(cos, -1.0, 1.0)), np.abs(norm / target - 1.0)
 
-    def violation(self, field_world):
+    def violation(self, field_world, extra=0):
         """max(angle / tolerance, magnitude error / tolerance) (...,): ≤ 1 where the constraint holds."""
-        angle, magnitude = self.errors(field_world)
+        angle, magnitude = self.errors(field_world, extra)
         return np.maximum(angle / self.angle, magnitude / self.magnitude)
 
     def steer(self, limits, robot_position, epm_moment, field_model):
@@ -70,7 +77,7 @@ class ActuationConstraint:
             J = np.concatenate([J_uv, J_w], axis=-1)  # (..., m, 3, 5)
             J = np.moveaxis(J, -3, -2).reshape(J.shape[:-3] + (3, 5 * m))
             q_target = np.concatenate([v_target / scale_v, w_target / scale_w], axis=-1).reshape(J.shape[:-2] + (5 * m,))
-            error = self.field - fields.sum(axis=-2)
+            error = self.command(1) - fields.sum(axis=-2)  # (..., C, 3)
             JJt = J @ np.swapaxes(J, -1, -2)
             damping = DAMPING * np.trace(JJt, axis1=-2, axis2=-1)[..., None, None] / 3.0 * np.eye(3)
             want = error / FEEDBACK_TIME - np.einsum("...ij,...j->...i", J, q_target)

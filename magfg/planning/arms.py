@@ -87,6 +87,19 @@ class ArmState:
         return cls(uv=uv, velocity=np.zeros_like(uv), axis=np.asarray(axis, dtype=float),
                    angular_velocity=np.zeros(np.shape(axis)))
 
+    @classmethod
+    def from_path(cls, limits, position, axis, dt):
+        """The arms at the second of two consecutive samples (..., 2, m, 3) of a path (EPM centres m and unit
+        axes, world) ``dt`` s apart: finite-difference velocity, and the angular velocity a₀ × a₁ θ / (|a₀ × a₁| dt)
+        that turns a₀ into a₁."""
+        uv = limits.plane_coordinates(position)
+        cross = np.cross(axis[..., 0, :, :], axis[..., 1, :, :])
+        sin = np.linalg.norm(cross, axis=-1, keepdims=True)
+        angle = np.arctan2(sin, np.sum(axis[..., 0, :, :] * axis[..., 1, :, :], axis=-1, keepdims=True))
+        omega = cross * (angle / np.maximum(sin, 1e-300)) / dt
+        return cls(uv=uv[..., 1, :, :], velocity=(uv[..., 1, :, :] - uv[..., 0, :, :]) / dt,
+                   axis=np.asarray(axis[..., 1, :, :], dtype=float), angular_velocity=omega)
+
     def take(self, index):
         """The state of candidate ``index`` (...,) along axis −3 (…, C, m, ·) → (…, m, ·)."""
         def pick(a):

@@ -82,7 +82,8 @@ class BlockPlanner:
     """Plans blocks of ``block`` samples at the rig's rate for ``n_epms`` arms (see the module docstring).
 
     ``weights``: the information weights (default: the sensors' own noise); ``field_model``: the field
-    model that scores candidates (default: the rig's)."""
+    model that scores candidates and steers the actuation constraint (default: the rig's; the point
+    dipole ranks them nearly alike, faster). The constraint itself is always checked with the rig's."""
 
     def __init__(self, rig, n_epms, block=None, settings=None, weights=None, field_model=None):
         self.rig = rig
@@ -94,6 +95,7 @@ class BlockPlanner:
         self.settings = settings or PlannerSettings()
         self.weights = weights or InformationWeights.sensor(rig)
         self.field_model = field_model or rig.field_model
+        self.check_model = rig.field_model
         self.epm_moment = np.full(n_epms, rig.epm.moment)
 
     def targets(self, state, rng):
@@ -136,8 +138,8 @@ class BlockPlanner:
         if constraint is not None:
             first = slice(0, self.block)
             field = constraint.field_at(robot[..., None, None, :], self.limits.world(paths.uv[..., first, :, :]),
-                                        paths.epm_axis[..., first, :, :], self.epm_moment, self.field_model)
-            violation = constraint.violation(field).max(axis=-1)  # (..., C)
+                                        paths.epm_axis[..., first, :, :], self.epm_moment, self.check_model)
+            violation = constraint.violation(field, extra=2).max(axis=-1)  # (..., C)
             feasible = feasible & (violation <= 1.0)
         information = self.information(rotation, position, paths.uv, paths.epm_axis)
         gain = log_det_gain(np.asarray(prior_information)[..., :, None, :, :], information).mean(axis=-2)  # (..., C)

@@ -6,8 +6,8 @@ fixed-lag smoother of one sensor, whose planner uses prior pose hypotheses until
 estimate) goes to a ``magfg.planning.BlockPlanner``, the arms follow the planned block, the
 sensors read it (``sensor_model.read_sensors``, the rig's true field model and hidden errors),
 and the estimator consumes the readings. Truth poses are static (P, 3, 3), (P, 3) or per sample
-(P, N, 3, 3), (P, N, 3) m, world from sensor; the start configuration of the arms (at rest) is
-epm_position, epm_axis (P, m, 3) world.
+(P, N, 3, 3), (P, N, 3) m, world from sensor; the arms start as at the second of two path samples
+epm_position, epm_axis ((P,) 2, m, 3), world (``ArmState.from_path``: the same sample and velocity).
 """
 
 from dataclasses import dataclass
@@ -18,7 +18,7 @@ from tqdm.auto import tqdm
 from magfg.core.sample import Sample
 from magfg.estimators.ekf import BatchedEKF
 from magfg.planning.arms import ArmState
-from magfg.planning.planner import prior_hypotheses
+from magfg.planning.planner import BlockPlan, prior_hypotheses
 from magfg.sim.sensor_model import read_sensors
 
 PRIOR_HYPOTHESES = 8  # pose hypotheses the planner averages over before an estimator has an estimate
@@ -65,7 +65,9 @@ class EkfLoop:
 
 class SmootherLoop:
     """The fixed-lag smoother of one sensor (P = 1); before its first estimate, and after losing track,
-    the planner averages over ``PRIOR_HYPOTHESES`` poses spread over the workspace."""
+    the planner averages over ``PRIOR_HYPOTHESES`` poses spread over the workspace (the first at its centre,
+    upright, where an actuation constraint then holds the field). ``first_attempt_ok``:
+    whether the initializer's first attempt, on the first block alone, found a pose (None: undecided)."""
 
     def __init__(self, rig, epm_moment, block, lag=None):
         from magfg.estimators.smoother import FixedLagLocalizer
@@ -73,11 +75,13 @@ class SmootherLoop:
         self.rig = rig
         self.localizer = FixedLagLocalizer(rig, epm_moment, block=block, lag=lag)
         self.last = None
+        self.first_attempt_ok = None
 
     def hypotheses(self, rng):
         e = self.last
         if e is None or not np.all(np.isfinite(e.covariance)):
             rotation, position, information = prior_hypotheses(self.rig, PRIOR_HYPOTHESES, rng)
+            rotation[0], position[0] = np.eye(3), 0.0  # the first: the workspace centre (an actuation target)
             return rotation[None], position[None], information[None]
         information = np.linalg.inv(e.covariance + 1e-12 * np.eye(6))
         return e.rotation[None, None], e.position[None, None], information[None, None]
@@ -91,11 +95,32 @@ class SmootherLoop:
                 mag_saturated=bool(readings["mag_saturated"][0, i]),
                 accel_saturated=bool(readings["accel_saturated"][0, i])))
         self.last = estimate
+        if self.first_attempt_ok is None and self.localizer.last_init is not None:
+            self.first_attempt_ok = bool(self.localizer.last_init.ok)
 
     def estimate(self):
         if self.last is None:
             return np.full((1, 3, 3), np.nan), np.full((1, 3), np.nan)
         return self.last.rotation[None], self.last.position[None]
+
+
+class FixedPath:
+    """A path known in advance (e.g. a random one) in the planner's place: ``plan`` hands out its next
+    block whatever the posterior. epm_position, epm_axis (N, m, 3) shared or (P, N, m, 3) per sensor."""
+
+    def __init__(self, planner, epm_position, epm_axis):
+        self.block, self.limits, self.epm_moment = planner.block, planner.limits, planner.epm_moment
+        self.epm_position, self.epm_axis = np.asarray(epm_position, dtype=float), np.asarray(epm_axis, dtype=float)
+        self._next = 0
+
+    def plan(self, state, rotation, position, information, rng, constraint=None):
+        s = slice(self._next, self._next + self.block)
+        self._next += self.block
+        batch = np.shape(rotation)[:-3]
+        epm_position = np.broadcast_to(self.epm_position[..., s, :, :], batch + (self.block,) + self.epm_position.shape[-2:])
+        epm_axis = np.broadcast_to(self.epm_axis[..., s, :, :], epm_position.shape)
+        return BlockPlan(epm_position=epm_position, epm_axis=epm_axis, velocity=None, angular_velocity=None, end=state,
+                         gain=np.full(batch, np.nan), feasible=np.ones(batch, dtype=bool))
 
 
 def _block_truth(truth, s):
@@ -109,13 +134,14 @@ def _block_truth(truth, s):
 
 def closed_loop(rig, estimator, planner, truth, epm_position, epm_axis, n_blocks, errors, rng, constraint=None,
                 acceleration=None, progress=False):
-    """Run ``n_blocks`` planned blocks (see the module docstring); ``errors`` a ``RigCalibration`` (the
+    """Run ``n_blocks`` planned blocks (see the module docstring; ``planner`` a ``BlockPlanner`` or a
+    ``FixedPath``); ``errors`` a ``RigCalibration`` (the
     hidden rig errors), ``acceleration`` (P, N, 3) m/s² world of moving sensors (None: at rest),
     ``constraint`` an ``ActuationConstraint`` (field per sensor (P, 3) or shared (3,))."""
     rotation, position = (np.asarray(a, dtype=float) for a in truth)
     n_poses, block = rotation.shape[0], planner.block
-    state = ArmState.at_rest(planner.limits, np.broadcast_to(epm_position, (n_poses,) + np.shape(epm_position)[-2:]),
-                             np.broadcast_to(epm_axis, (n_poses,) + np.shape(epm_axis)[-2:]))
+    state = ArmState.from_path(planner.limits, np.broadcast_to(epm_position, (n_poses,) + np.shape(epm_position)[-3:]),
+                               np.broadcast_to(epm_axis, (n_poses,) + np.shape(epm_axis)[-3:]), 1.0 / rig.rate)
     m, N = planner.limits.n_epms, n_blocks * block
     path_position, path_axis = np.empty((n_poses, N, m, 3)), np.empty((n_poses, N, m, 3))
     readings = {"accel": np.empty((n_poses, N, 3)), "mag": np.empty((n_poses, N, 3)),
