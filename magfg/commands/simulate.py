@@ -7,6 +7,7 @@ from magfg.commands.arguments import (add_rig_option, finite, non_negative, outp
 from factors.field_model import FIELD_MODELS
 from magfg.io.recording import write_recording
 from magfg.core.rig import load_rig
+from magfg.sim.epm_paths import EPM_PATHS
 from magfg.sim.sensor_motion import MOTIONS, MotionSpec
 from magfg.sim.sensor_model import RigDrift
 from magfg.sim.simulator import SimulationSpec, simulate
@@ -43,6 +44,9 @@ def configure(parser):
                              "(default: drawn from --seed)")
     parser.add_argument("--field-model", choices=FIELD_MODELS, default=None,
                         help=f"EPM field of the truth (default: the rig file's, {rig.epm.field_model})")
+    parser.add_argument("--epm-paths", choices=EPM_PATHS, default="random",
+                        help="EPM arm paths: smooth random (default), or planned in the loop for information from the "
+                             "paper's EKF's posterior (docs/planning.md)")
     add_rig_option(parser)
     parser.add_argument("--position", type=finite, nargs=3, metavar=("X", "Y", "Z"),
                         help="sensor position in m, world frame (default random in the workspace)")
@@ -69,6 +73,7 @@ def spec_from_args(args):
         motion=MotionSpec(kind=args.motion, **overrides), errors=args.errors, rig_seed=args.rig_seed,
         field_model=args.field_model,
         position=None if args.position is None else np.array(args.position), drift=drift_from_args(args),
+        epm_paths=args.epm_paths,
     )
 
 
@@ -95,6 +100,6 @@ def run(args):
     saturated = int(np.count_nonzero(recording.mag_saturated))
     gyro_saturated = int(np.count_nonzero(recording.gyro_saturated))
     print(f"wrote {args.out}: {recording.n_samples} samples at {args.rate:g} Hz, {recording.n_epms} EPMs, "
-          f"motion {args.motion}, errors {args.errors}, field model {recording.attrs['field_model']}, {saturated} saturated magnetometer samples"
+          f"motion {args.motion}, EPM paths {args.epm_paths}, errors {args.errors}, field model {recording.attrs['field_model']}, {saturated} saturated magnetometer samples"
           + (f", {gyro_saturated} saturated gyroscope samples" if gyro_saturated else ""))
     return 0

@@ -9,7 +9,7 @@ import dataclasses
 import time
 
 from magfg.commands.arguments import add_rig_option, output_folder, refuse_inapplicable, rig_from_args
-from magfg.studies import conditioning, motion, observability, observer, observer10k
+from magfg.studies import active, conditioning, motion, observability, observer, observer10k
 from magfg.studies.parallel import BACKENDS, Execution
 from magfg.studies.report import comparison_table
 
@@ -19,6 +19,7 @@ STUDIES = {
     "observer": observer,
     "observer10k": observer10k,
     "motion": motion,
+    "active": active,
 }
 
 
@@ -52,6 +53,8 @@ SIZE_OPTIONS = {
     "--motion-start": ("motion_start", float, "s after which drifts begin and spikes start"),
     "--smoother-poses": ("smoother_poses", int, "poses also run through the fixed-lag smoother (0: none)"),
     "--smoother-lag": ("smoother_lag", float, "smoother lag in s (default: the smoother's own)"),
+    "--smoother-blocks": ("smoother_blocks", int, "blocks per smoother run"),
+    "--candidates": ("candidates", int, "planner candidates per block"),
 }
 
 

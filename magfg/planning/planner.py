@@ -20,6 +20,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.spatial.transform import Rotation
 
+from factors.dipole import summed_field_world
 from magfg.planning.arms import ArmLimits, ArmState, rollout
 from magfg.planning.information import InformationWeights, field_information, gravity_information, log_det_gain
 
@@ -82,8 +83,9 @@ class BlockPlanner:
     """Plans blocks of ``block`` samples at the rig's rate for ``n_epms`` arms (see the module docstring).
 
     ``weights``: the information weights (default: the sensors' own noise); ``field_model``: the field
-    model that scores candidates and steers the actuation constraint (default: the rig's; the point
-    dipole ranks them nearly alike, faster). The constraint itself is always checked with the rig's."""
+    model that scores candidates and steers the actuation constraint (default: the point dipole, 2-6 %
+    off the exact cylinder out here, which ranks candidates alike at a fifth of the cost). The
+    constraint itself is always checked with the rig's model."""
 
     def __init__(self, rig, n_epms, block=None, settings=None, weights=None, field_model=None):
         self.rig = rig
@@ -94,7 +96,7 @@ class BlockPlanner:
         self.dt = 1.0 / rig.rate
         self.settings = settings or PlannerSettings()
         self.weights = weights or InformationWeights.sensor(rig)
-        self.field_model = field_model or rig.field_model
+        self.field_model = field_model or summed_field_world
         self.check_model = rig.field_model
         self.epm_moment = np.full(n_epms, rig.epm.moment)
 

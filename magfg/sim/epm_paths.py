@@ -10,6 +10,8 @@ import numpy as np
 
 from factors.lie import so3_exp
 
+EPM_PATHS = ("random", "planned")  # planned: chosen in the loop by magfg.planning (magfg.sim.simulator)
+
 
 def plane_frames(rig, n_epms):
     """Centre (m, 3) and in-plane unit axes (m, 2, 3) of each EPM's motion plane, world frame."""

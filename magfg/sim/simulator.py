@@ -1,12 +1,15 @@
-"""Simulated recordings: random EPM paths, a sensor pose and motion, the sensor model (Hall,
-accelerometer and gyroscope)."""
+"""Simulated recordings: random or planned EPM paths, a sensor pose and motion, the sensor model (Hall,
+accelerometer and gyroscope). Planned paths are made in the loop (``closed_loop``): the paper's EKF
+localizes the sensor block by block and ``magfg.planning`` chooses each next block from its posterior."""
 
 from dataclasses import asdict, dataclass, field
 
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from magfg.sim.epm_paths import random_epm_paths
+from magfg.planning import BlockPlanner
+from magfg.sim.closed_loop import EkfLoop, closed_loop
+from magfg.sim.epm_paths import EPM_PATHS, random_epm_paths
 from magfg.io.recording import Recording
 from magfg.core.rig import load_rig
 from magfg.sim.sensor_model import RigDrift, draw_errors, draw_gyro_bias, read_gyro, read_sensors
@@ -31,6 +34,13 @@ class SimulationSpec:
     rotation: np.ndarray | None = None  # (3, 3) world from sensor; None: random
     position: np.ndarray | None = None  # (3,) m, world; None: random in the workspace
     drift: RigDrift | None = None  # the rig changing during the recording; None: it does not
+    epm_paths: str = "random"  # "random" (smooth random arm paths) or "planned" (EKF + planner in the loop)
+
+    def __post_init__(self):
+        if self.epm_paths not in EPM_PATHS:
+            raise ValueError(f"unknown EPM path kind {self.epm_paths!r}; choose one of {', '.join(EPM_PATHS)}")
+        if self.epm_paths == "planned" and self.drift is not None:
+            raise ValueError("planned EPM paths are simulated without rig drift")
 
 
 def drift_attrs(drift):
@@ -53,6 +63,12 @@ def simulate(spec, rig=None):
     if n < 1:
         raise ValueError(f"{spec.seconds} s at {rate} Hz is less than one sample")
     rng = np.random.default_rng(spec.seed)
+    planned = spec.epm_paths == "planned"
+    if planned and rate != rig.rate:
+        raise ValueError(f"planned EPM paths run at the rig's rate, {rig.rate:g} Hz, not {rate:g} Hz")
+    n_blocks = -(-n // rig.block)
+    if planned:  # whole blocks, trimmed to n samples at the end
+        n = n_blocks * rig.block
     t = np.arange(n) / rate
     epm_position, epm_axis = random_epm_paths(rig, spec.n_epms, n, rate, rng)
     rotation0, position0 = random_pose(rig, rng)
@@ -66,8 +82,14 @@ def simulate(spec, rig=None):
     error_rng = rng if spec.rig_seed is None else np.random.default_rng([spec.rig_seed, RIG_SEED_STREAM])
     errors = draw_errors(rig.error_budget(spec.errors), spec.n_epms, error_rng)
     drift = None if spec.drift is None else spec.drift.series(t)
-    readings = read_sensors(rig, rotation, position, epm_position, epm_axis, epm_moment, errors, rng,
-                            acceleration=motion.acceleration, drift=drift)
+    if planned:
+        run = closed_loop(rig, EkfLoop(rig, 1, epm_moment), BlockPlanner(rig, spec.n_epms), (rotation[None], position[None]),
+                          epm_position[:2], epm_axis[:2], n_blocks, errors, rng, acceleration=motion.acceleration[None])
+        epm_position, epm_axis = run.epm_position[0], run.epm_axis[0]
+        readings = {key: value[0] for key, value in run.readings.items()}
+    else:
+        readings = read_sensors(rig, rotation, position, epm_position, epm_axis, epm_moment, errors, rng,
+                                acceleration=motion.acceleration, drift=drift)
     gyro_bias = draw_gyro_bias(rig, rng)
     gyro, gyro_saturated = read_gyro(rig, motion.angular_rate, gyro_bias, rng)
     attrs = {
@@ -77,12 +99,18 @@ def simulate(spec, rig=None):
         "errors": spec.errors,
         "field_model": rig.epm.field_model,
         "truth_gyro_bias": gyro_bias,
+        "epm_paths": spec.epm_paths,
     }
     if spec.rig_seed is not None:
         attrs["rig_seed"] = spec.rig_seed
     attrs.update({f"motion_{k}": v for k, v in asdict(spec.motion).items() if k != "kind" and v is not None})
     if spec.drift is not None:
         attrs.update(drift_attrs(spec.drift))
+    keep = slice(0, int(round(spec.seconds * rate)))  # planned paths ran whole blocks
+    t, rotation, position = t[keep], rotation[keep], position[keep]
+    epm_position, epm_axis = epm_position[keep], epm_axis[keep]
+    readings = {key: value[keep] for key, value in readings.items()}
+    gyro, gyro_saturated = gyro[keep], gyro_saturated[keep]
     recording = Recording(
         t=t,
         accel=readings["accel"],

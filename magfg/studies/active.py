@@ -22,7 +22,6 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from factors.dipole import summed_field_world
 from magfg.core.metrics import (CONVERGED_AXIS_ERROR, CONVERGED_STEPS, angle_error_deg, convergence_step,
                                 within_tolerance)
 from magfg.core.rig import load_rig
@@ -63,8 +62,7 @@ QUICK = Params(poses=8, iterations=155, chunk=8, smoother_poses=2, smoother_bloc
 
 def _planner(rig, params, m):
     settings = PlannerSettings(candidates=params.candidates, horizon=params.horizon, stride=params.stride)
-    # Candidates are scored on the point dipole (a few % off the cylinder out here, ~5 × faster).
-    return BlockPlanner(rig, m, params.block, settings, field_model=summed_field_world)
+    return BlockPlanner(rig, m, params.block, settings)
 
 
 def _scenario(rig, params, m, poses, seed, blocks):
