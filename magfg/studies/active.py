@@ -216,7 +216,9 @@ def _targets(summary, params):
                                                        get(2, "random", "ekf", "median_final_position_error"))
     out["smoother_m1_planned_error_over_m2_random"] = ratio(get(1, "planned", "smoother", "median_final_position_error"),
                                                             get(2, "random", "smoother", "median_final_position_error"))
-    random, planned, actuated = (get(2, p, "ekf", "mean_window_logdet") for p in PATHS)
+    # The gain of the first block, where the smoother's planner designs for its prior (the EKF's for T0 = I).
+    which = "smoother" if params.smoother_poses else "ekf"
+    random, planned, actuated = (get(2, p, which, "mean_window_logdet") for p in PATHS)
     out["m2_information_gain_nats"] = None if planned is None else planned - random
     out["m2_actuated_information_gain_nats"] = None if actuated is None else actuated - random
     out["gain_retained"] = ratio(out["m2_actuated_information_gain_nats"], out["m2_information_gain_nats"])
@@ -332,7 +334,7 @@ def _write_report(output, s, params):
         f"- m = 1 planned over m = 2 random, median final position error: EKF {_fmt(t['ekf_m1_planned_error_over_m2_random'], '{:.2f}')}, "
         f"smoother {_fmt(t['smoother_m1_planned_error_over_m2_random'], '{:.2f}')} (target ≤ 1): "
         f"{'met' if t['met']['m1_planned_reaches_m2_random'] else 'missed'}",
-        f"- information gain of the first block over random (m = 2, at the truth): planned {_fmt(t['m2_information_gain_nats'], '{:.2f}')} nats, "
+        f"- information gain of the first block over random (m = 2, {'smoother' if params.smoother_poses else 'EKF'} runs, at the truth): planned {_fmt(t['m2_information_gain_nats'], '{:.2f}')} nats, "
         f"actuated {_fmt(t['m2_actuated_information_gain_nats'], '{:.2f}')} nats: retained {_fmt(t['gain_retained'], '{:.0%}')} "
         f"(target ≥ 50 %): {'met' if t['met']['gain_retained'] else 'missed'}",
     ])
