@@ -7,6 +7,7 @@ they are made, so an interrupted or killed run keeps what it collected; at the e
 account is printed. Ctrl-C and SIGTERM stop the run, however often they come.
 """
 
+import dataclasses
 import sys
 import time
 
@@ -23,6 +24,7 @@ from magfg.live.foxglove_server import DEFAULT_PORT as DEFAULT_FOXGLOVE_PORT, fo
 from magfg.live.epm_sources import FileLineSource, UdpLineSource, parse_source_spec, recording_source, simulated_source
 from magfg.live.pairing import PairingSettings
 from magfg.live.pipeline import run_pipeline
+from magfg.live.planning_loop import LivePlanner, LocalPath, SharedPath, TargetSender
 from magfg.live.reader import EmulatedSensors, HardwareSensors
 from magfg.live.report import account_lines, estimate_lines, fault_lines, faults_match, stuck_reads_match
 from magfg.live.session import session_recording
@@ -76,6 +78,12 @@ def configure(parser):
                         help=f"--motion move: turn rate in deg/s (default {np.degrees(defaults.turn):g})")
     parser.add_argument("--epm-source", metavar="SOURCE",
                         help="--bus: EPM poses from stdin (default), udp:PORT (127.0.0.1) or recording:FILE (docs/live.md)")
+    parser.add_argument("--plan", action="store_true",
+                        help="plan the EPM paths for information from the estimates (docs/planning.md): with --emulate "
+                             "the plan drives the emulated arms; with --bus it goes to --plan-targets")
+    parser.add_argument("--plan-targets", type=tcp_port, metavar="PORT",
+                        help="--plan: also send the planned EPM poses as JSON lines (docs/live.md pose stream) to "
+                             "udp 127.0.0.1:PORT, for the arms to follow")
     parser.add_argument("--method", choices=ONLINE_METHODS, default="smoother", help="estimator (default smoother)")
     parser.add_argument("--block", type=int, default=rig.block, help=f"samples per update (default {rig.block})")
     parser.add_argument("--lag", type=positive, help="smoother window in s (default the smoother's)")
@@ -109,6 +117,10 @@ def _check_args(args, rig):
         raise ValueError("--motion is for --emulate; a real sensor moves as it is moved")
     refuse_inapplicable({"--speed": (args.speed, ("move",)), "--turn": (args.turn, ("move",))},
                         args.motion or "static", "--motion")
+    if args.plan_targets is not None and not args.plan:
+        raise ValueError("--plan-targets sends the planner's targets: give --plan too")
+    if args.plan and not args.emulate and (args.plan_targets is None or args.seconds is None):
+        raise ValueError("--plan with real arms (--bus) needs --plan-targets PORT to send them the plan and --seconds")
     kind, value = parse_source_spec(args.epm_source or "stdin")
     inputs = [args.calibration] + ([value] if kind == "recording" else [])
     output_file(args.out, "--out", inputs)
@@ -121,6 +133,8 @@ def _setup(args, rig):
         seconds = args.seconds or DEFAULT_EMULATED_SECONDS
         motion = _motion(args)
         emulated = draw_emulated_rig(rig, args.epms, seconds, args.seed, args.fault_rate, motion)
+        if args.plan:
+            emulated = dataclasses.replace(emulated, shared=SharedPath(emulated.epm_position, emulated.epm_axis))
         moving = (f", moving at {1e3 * motion.speed:g} mm/s and {np.degrees(motion.turn):g} °/s from there"
                   if motion.kind == "move" else "")
         text = (f"emulated rig, {args.epms} EPMs, seed {args.seed}, fault rate {args.fault_rate:g}, {seconds:g} s; "
@@ -236,6 +250,28 @@ def _output_lines(args, outputs, truth):
     return all(sink.error is None for sink in outputs)
 
 
+def _both(first, second):
+    def call(item):
+        first(item)
+        second(item)
+    return call
+
+
+def _planner(args, rig, sensors, source, seconds):
+    """The ``LivePlanner`` of --plan (None without): the shared emulated path, or real arms' own buffer."""
+    if not args.plan:
+        return None
+    sender = TargetSender(args.plan_targets) if args.plan_targets is not None else None
+    t0 = lambda: None if source.times is None else float(source.times[0])  # noqa: E731 (run time 0, monotonic)
+    rng = np.random.default_rng([args.seed, 12])
+    if args.emulate:
+        emulated = sensors.emulated
+        return LivePlanner(rig, args.epms, args.block, emulated.shared, emulated.path_t, rng, sender, t0, lookahead=1)
+    n = int(np.ceil(seconds * rig.rate)) + 1
+    return LivePlanner(rig, args.epms, args.block, LocalPath(n, args.epms), np.arange(n) / rig.rate, rng, sender,
+                       lookahead=0)
+
+
 def run(args, clock=None):
     """The command; ``clock`` (a ``magfg.emulation.SimClock``) runs it as a deterministic simulation."""
     try:
@@ -249,15 +285,27 @@ def run(args, clock=None):
             pairing = PairingSettings(epm_tolerance=args.epm_tolerance, imu_tolerance=args.imu_tolerance)
             outputs = _open_outputs(args, moment, rig, truth, view)
             print(f"magfg live: {text}; method {args.method}", flush=True)
+            planner = _planner(args, rig, sensors, source, seconds)
             try:
                 with foxglove_sinks(args.foxglove, rig, truth, on_sample=outputs[1], on_estimate=outputs[0]) as sinks:
+                    on_sample, on_estimate = sinks.on_sample, sinks.on_estimate
+                    if planner is not None:
+                        on_sample, on_estimate = _both(on_sample, planner.observe), _both(on_estimate, planner)
                     result = run_pipeline(sensors, source, estimator, seconds=seconds, queue_size=args.queue_size,
                                           pairing=pairing, calibration=calibration, view=view, clock=clock, stop=stop,
-                                          on_estimate=sinks.on_estimate, on_sample=sinks.on_sample)
+                                          on_estimate=on_estimate, on_sample=on_sample)
             finally:
                 for sink in outputs:
                     sink.close()
-            return _report(args, result, estimator, moment, rig, truth, outputs)
+                if planner is not None:
+                    planner.path.close()
+                    if planner.sender is not None:
+                        planner.sender.close()
+            code = _report(args, result, estimator, moment, rig, truth, outputs)
+            if planner is not None:
+                print(f"  planned {planner.blocks} blocks of EPM poses"
+                      + (f", {planner.sender.sent} sent to udp 127.0.0.1:{args.plan_targets}" if planner.sender else ""))
+            return code
     except BrokenPipeError:
         raise  # a closed stdout: magfg.cli ends quietly
     except (RecordingError, CalibrationError, ValueError, OSError, RuntimeError) as exc:

@@ -39,6 +39,13 @@ class EmulatedRig:
     gyro_noise: float  # rad/s
     fault_rate: float  # probability of each fault kind (see emulation.FaultRates)
     seed: int
+    shared: object = None  # a ``planning_loop.SharedPath``: the path the planner writes ahead (None: fixed)
+
+    def path(self):
+        """EPM positions (N, m, 3) m and axes (N, m, 3), world: the shared, planned path or the fixed one."""
+        if self.shared is not None:
+            return self.shared.position, self.shared.axis
+        return self.epm_position, self.epm_axis
 
 
 def draw_emulated_rig(rig, n_epms, seconds, seed, fault_rate, motion=None):
@@ -85,12 +92,13 @@ class Physics:
     def epm_at(self, run_t):
         """EPM position (m, 3) and axis (m, 3) at run time ``run_t`` (s), held at the path's ends."""
         e = self.emulated
+        position, axis = e.path()
         i = int(np.searchsorted(e.path_t, run_t, side="right"))
         if i == 0 or i == len(e.path_t):
             k = 0 if i == 0 else -1
-            return e.epm_position[k], e.epm_axis[k]
-        before = EpmPose(e.path_t[i - 1], e.epm_position[i - 1], e.epm_axis[i - 1])
-        after = EpmPose(e.path_t[i], e.epm_position[i], e.epm_axis[i])
+            return position[k].copy(), axis[k].copy()
+        before = EpmPose(e.path_t[i - 1], position[i - 1].copy(), axis[i - 1].copy())
+        after = EpmPose(e.path_t[i], position[i].copy(), axis[i].copy())
         return interpolate_pose(before, after, run_t)
 
     def __call__(self, t):

@@ -59,16 +59,17 @@ class ScheduledEpmSource(_Source):
         if self.times is None:
             return []
         end = int(np.searchsorted(self.times, now, side="right"))
-        poses = [EpmPose(float(self.times[i]), self.position[i], self.axis[i]) for i in range(self._next, end)]
+        poses = [EpmPose(float(self.times[i]), self.position[i].copy(), self.axis[i].copy()) for i in range(self._next, end)]
         self._next = max(self._next, end)
         self.account.read += len(poses)
         return poses
 
 
 def simulated_source(emulated):
-    """The EPM paths of an ``emulated.EmulatedRig``, pose k released at t0 + path_t[k]."""
+    """The EPM paths of an ``emulated.EmulatedRig``, pose k released at t0 + path_t[k] (a planned path as the
+    planner has written it by then)."""
     path_t = emulated.path_t
-    return ScheduledEpmSource(lambda t0: t0 + path_t, emulated.epm_position, emulated.epm_axis, "simulator")
+    return ScheduledEpmSource(lambda t0: t0 + path_t, *emulated.path(), "simulator")
 
 
 def recording_source(recording, name="recording"):
