@@ -6,25 +6,34 @@ import socket
 
 import numpy as np
 
+from magfg.cli import main
 from magfg.commands import live
 from magfg.emulation import SimClock
 from magfg.io.recording import read_recording
 from magfg.live.pose_stream import parse_pose_line
 from magfg.planning.arms import ArmLimits
-from magfg.sim.simulator import SimulationSpec, simulate
 from magfg.studies import active
 from magfg.studies.parallel import Execution
 
 
-def test_planned_recording_follows_the_arm_limits_and_moves(rig):
-    recording = simulate(SimulationSpec(n_epms=2, seconds=3.0, seed=4, epm_paths="planned"), rig)
-    assert recording.n_samples == 150 and recording.attrs["epm_paths"] == "planned"
+def test_planned_recording_follows_the_arm_limits_and_moves(rig, tmp_path, capsys):
+    out = tmp_path / "planned.h5"
+    assert main(["simulate", str(out), "--epm-paths", "planned", "--seconds", "2.9", "--seed", "4"]) == 0
+    recording = read_recording(out)
+    assert recording.n_samples == 145 and recording.attrs["epm_paths"] == "planned"
     limits = ArmLimits.from_rig(rig, 2)
     uv = limits.plane_coordinates(recording.epm_position)
     assert np.allclose(limits.world(uv), recording.epm_position) and np.abs(uv).max() <= limits.half_side
     speed = np.linalg.norm(np.diff(uv, axis=0), axis=-1) * rig.rate
     assert speed.max() <= limits.max_speed * (1 + 1e-9)
     assert speed[20:].mean() > 0.2 * limits.max_speed  # the planner moves the arms
+
+
+def test_planned_paths_refuse_what_they_cannot_do(rig, tmp_path, capsys):
+    assert main(["simulate", str(tmp_path / "x.h5"), "--epm-paths", "planned", "--rate", "100"]) == 2
+    assert "rig's rate" in capsys.readouterr().err
+    assert main(["simulate", str(tmp_path / "x.h5"), "--epm-paths", "planned", "--moment-drift", "-2"]) == 2
+    assert "without rig drift" in capsys.readouterr().err
 
 
 def _parse(*argv):

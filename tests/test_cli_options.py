@@ -182,6 +182,8 @@ STUDY_SIZES = [
      "--errors", "none"],
     ["motion", "--out", "x", "--poses", "2", "--iterations", "5", "--motion-start", "1.5", "--smoother-poses", "0",
      "--smoother-lag", "2.5", "--errors", "realistic"],
+    ["active", "--out", "x", "--poses", "4", "--iterations", "9", "--chunk", "2", "--smoother-poses", "1",
+     "--smoother-blocks", "3", "--candidates", "16", "--errors", "none"],
 ]
 
 

@@ -289,8 +289,9 @@ def run(args, clock=None):
             try:
                 with foxglove_sinks(args.foxglove, rig, truth, on_sample=outputs[1], on_estimate=outputs[0]) as sinks:
                     on_sample, on_estimate = sinks.on_sample, sinks.on_estimate
-                    if planner is not None:
-                        on_sample, on_estimate = _both(on_sample, planner.observe), _both(on_estimate, planner)
+                    if planner is not None:  # real arms: the planner keeps their reported poses
+                        on_estimate = _both(on_estimate, planner)
+                        on_sample = on_sample if args.emulate else _both(on_sample, planner.observe)
                     result = run_pipeline(sensors, source, estimator, seconds=seconds, queue_size=args.queue_size,
                                           pairing=pairing, calibration=calibration, view=view, clock=clock, stop=stop,
                                           on_estimate=on_estimate, on_sample=on_sample)

@@ -100,12 +100,6 @@ class ArmState:
         return cls(uv=uv[..., 1, :, :], velocity=(uv[..., 1, :, :] - uv[..., 0, :, :]) / dt,
                    axis=np.asarray(axis[..., 1, :, :], dtype=float), angular_velocity=omega)
 
-    def take(self, index):
-        """The state of candidate ``index`` (...,) along axis −3 (…, C, m, ·) → (…, m, ·)."""
-        def pick(a):
-            return np.take_along_axis(a, np.asarray(index)[..., None, None, None], axis=-3)[..., 0, :, :]
-        return ArmState(*(pick(getattr(self, name)) for name in ("uv", "velocity", "axis", "angular_velocity")))
-
 
 def _turn(vector, rotation_vector):
     """Exp(θ) v for unit vectors v (..., 3) and rotation vectors θ (..., 3) rad (Rodrigues), renormalised."""
