@@ -22,7 +22,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from magfg.core.metrics import (CONVERGED_AXIS_ERROR, CONVERGED_STEPS, angle_error_deg, convergence_step,
+from magfg.core.metrics import (CONVERGED_STEPS, angle_error_deg, convergence_step,
                                 within_tolerance)
 from magfg.core.rig import load_rig
 from magfg.planning import ActuationConstraint, BlockPlanner, InformationWeights, PlannerSettings, pose_information
