@@ -98,12 +98,13 @@ def _check_limits(planner, positions, axes, omega, dt):
 
 @pytest.mark.parametrize("m", [1, 3])
 def test_planned_paths_respect_every_arm_limit(rng, m):
-    """Ten planned blocks for four problems at once, from arms heading for their squares' edges at full speed."""
+    """Ten planned blocks for four problems at once, from arms heading for their squares' edges at full speed
+    with just the room to brake (1.2 cm)."""
     rig = load_rig()
     planner = BlockPlanner(rig, m, settings=PlannerSettings(candidates=48, horizon=2, stride=4))
     lim = planner.limits
     problems = 4
-    uv = np.tile(np.array([lim.half_side - 0.01, -lim.half_side + 0.02]), (problems, m, 1))
+    uv = np.tile(np.array([lim.half_side - 0.0125, -lim.half_side + 0.02]), (problems, m, 1))
     state = ArmState(uv=uv, velocity=np.tile([lim.max_speed, 0.0], (problems, m, 1)),
                      axis=np.tile([0.0, 0.0, 1.0], (problems, m, 1)), angular_velocity=np.zeros((problems, m, 3)))
     start_position = lim.world(state.uv)

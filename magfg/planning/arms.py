@@ -6,7 +6,9 @@ its magnetisation axis turns freely. A rollout steers every EPM towards a target
 velocity and a target angular velocity per segment, changing each by at most the rig's
 acceleration per sample (so speed never exceeds the target's bound and acceleration never its
 limit), and is feasible only if every centre stays inside its square with room to brake to rest
-before the edge. Braking (all targets zero) from a feasible state is always feasible.
+before the edge. Braking (all targets zero) from a feasible state is always feasible. A start state
+that is not (a random path's, which reflects off the edges) only has to get no worse: braking and
+moving back inside are then feasible, moving further out is not.
 
 Arrays: uv (..., m, 2) m in-plane coordinates, velocity (..., m, 2) m/s, axis (..., m, 3) unit,
 world frame, angular_velocity (..., m, 3) rad/s, world frame; positions (..., N, m, 3) m, world.
@@ -58,16 +60,17 @@ class ArmLimits:
         """uv (..., m, 2) of EPM centres (..., m, 3) on their planes (the inverse of ``world``)."""
         return np.einsum("...mj,mkj->...mk", np.asarray(position, dtype=float) - self.centres, self.in_plane)
 
-    def can_brake(self, uv, velocity, dt):
-        """(...,) bool: every centre inside its square with room to brake before the edge it moves to.
+    def shortfall(self, uv, velocity, dt):
+        """(outside, braking) (...,) m: how far the centres are outside their squares, and how much room
+        they lack to brake before the edge each moves to (both 0 when all is well); EPM axis −1.
 
         Braking at full acceleration along −v covers |v_i| |v| / (2 a) along axis i, plus at most
-        |v_i| dt from the sampling; EPM axis −1."""
+        |v_i| dt from the sampling."""
         speed = np.sqrt(np.einsum("...i,...i->...", velocity, velocity))[..., None]
         room = self.half_side - np.sign(velocity) * uv
         need = np.abs(velocity) * (speed / (2.0 * self.max_acceleration) + dt)
-        inside = np.all(np.abs(uv) <= self.half_side + 1e-12, axis=(-1, -2))
-        return inside & np.all(room + 1e-12 >= need, axis=(-1, -2))
+        return (np.maximum((np.abs(uv) - self.half_side).max(axis=(-1, -2)), 0.0),
+                np.maximum((need - room).max(axis=(-1, -2)), 0.0))
 
 
 @dataclass(frozen=True)
@@ -151,6 +154,7 @@ def rollout(limits, state, target_velocity, target_angular_velocity, samples_per
     out_uv, out_axis = np.empty(shape + (n,) + uv.shape[-2:]), np.empty(shape + (n,) + axis.shape[-2:])
     out_v, out_w = np.empty_like(out_uv), np.empty_like(out_axis)
     feasible = np.ones(shape, dtype=bool)
+    allowed = [value + 1e-12 for value in limits.shortfall(uv, velocity, dt)]  # m: 0 from a feasible state
     dv, dw = limits.max_acceleration * dt, limits.max_angular_acceleration * dt
     for k in range(n):
         v_target = target_velocity[..., k // samples_per_segment, :, :]
@@ -163,7 +167,8 @@ def rollout(limits, state, target_velocity, target_angular_velocity, samples_per
         omega = _toward(omega, w_target, dw)
         uv = uv + dt * velocity
         axis = _turn(axis, omega * dt)
-        feasible &= limits.can_brake(uv, velocity, dt)
+        outside, braking = limits.shortfall(uv, velocity, dt)
+        feasible &= (outside <= allowed[0]) & (braking <= allowed[1])
         out_uv[..., k, :, :], out_axis[..., k, :, :] = uv, axis
         out_v[..., k, :, :], out_w[..., k, :, :] = velocity, omega
     return Rollout(uv=out_uv, epm_axis=out_axis, velocity=out_v, angular_velocity=out_w,
