@@ -20,6 +20,9 @@ from magfg.io.estimates import write_estimates_csv
 
 SEED = 0  # the benchmark's corpus
 ITEMS = 2 * len(KINDS)
+# Items of the full corpus that once failed, with the method that failed: an arm dropout right after
+# a moving sensor's fix (a traceback), EPM pose jumps under a still sensor (confidently wrong poses).
+REGRESSIONS = ((1402, "smoother"), (947, "batch"), (1139, "smoother"))
 TIMEOUT = 300.0  # s per run; a normal run takes about a second, so only a real hang reaches it
 
 
@@ -56,11 +59,11 @@ def test_judge_uses_sigma_along_the_error_in_the_world_frame(tmp_path):
 
 
 def test_hostile_corpus_subset(tmp_path):
-    tasks = [(SEED, index, None) for index in range(ITEMS)]
+    tasks = [(SEED, index, None) for index in range(ITEMS)] + [(SEED, index, (method,)) for index, method in REGRESSIONS]
     records = [Record(seed, index, KINDS[index % len(KINDS)], result.get("detail", ""), method, result)
                for seed, index, method, result in run_corpus(tasks, tmp_path, workers=2, timeout=TIMEOUT)]
     assert {r.kind for r in records} == set(KINDS)
-    assert {r.index for r in records} == set(range(ITEMS))
+    assert {r.index for r in records} == set(range(ITEMS)) | {index for index, _ in REGRESSIONS}
     failures = [r for r in records if is_failure(r)]
     if failures:
         pytest.fail(f"{len(failures)} of {len(records)} runs fail issue 8's target:\n" + "\n".join(failure_groups(failures)),

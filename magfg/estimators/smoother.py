@@ -138,6 +138,7 @@ class FixedLagLocalizer:
         self._keys_in_graph = 0
         self._last_velocity = np.zeros(3)
         self._start_velocity = np.zeros(3)  # m/s world: the first velocity key's initial value (a moving fix's)
+        self._start_prior = None  # a moving fix's pose prior on the first key: its window's data, left out of the graph
         self._bias = gtsam.imuBias.ConstantBias()
         self._last_reading = None  # (t, gyro, accel) of the previous key's sample
         self._imu_window = []  # the latest (accel, gyro) readings, for the rest detector
@@ -198,9 +199,11 @@ class FixedLagLocalizer:
             return None
         pose = gtsam.Pose3(gtsam.Rot3(result.rotation), result.position)
         pending, self._pending = self._pending, []
-        if result.velocity is not None:  # the fix is the pose at the end of its window: the graph starts there
-            pending = [b for b in pending if b.t >= self._attempt_end]
+        if result.velocity is not None:  # the fix is the pose at the end of its window: the graph starts there,
+            pending = [b for b in pending if b.t >= self._attempt_end]  # with the window's information as a prior
             self._start_velocity = result.velocity
+            self._start_prior = gtsam.PriorFactorPose3(gtsam.symbol("x", self._key_index), pose,
+                                                       gtsam.noiseModel.Gaussian.Covariance(result.covariance))
         self.status = "tracking"
         self.fixes += 1
         # All pending blocks go in one update: with small blocks a single key alone can be
@@ -294,6 +297,8 @@ class FixedLagLocalizer:
                 graph.add(gtsam.PriorFactorVector(velocity_key, np.zeros(3), gtsam.noiseModel.Isotropic.Sigma(
                     3, self.settings.start_velocity_sigma)))
                 velocity = self._start_velocity
+                if self._start_prior is not None:
+                    graph.add(self._start_prior)
             if model == "imu" and previous is None:
                 sigmas = bias_prior_sigmas(self.rig, self.rig.error_budget(self.rig.factor_graph.assumed_errors).accel_bias)
                 graph.add(gtsam.PriorFactorConstantBias(bias_key, self._bias, gtsam.noiseModel.Diagonal.Sigmas(
