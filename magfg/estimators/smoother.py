@@ -41,20 +41,23 @@ import numpy as np
 
 from magfg.estimators.blocks import BlockBuilder
 from magfg.estimators.imu import bias_prior_sigmas, preintegrate, preintegration_params
-from magfg.estimators.motion import (REST_PROCESS_NOISE_SCALE, REST_WINDOW, RestDetector, block_at_rest, constant_velocity_factor, in_block_offsets,
-                                     moving_block_factor, resolve_motion_model)
+from magfg.estimators.motion import (REST_PROCESS_NOISE_SCALE, REST_WINDOW, RestDetector, block_at_rest,
+                                     constant_velocity_factor, in_block_offsets, moving_block_factor,
+                                     resolve_motion_model)
 from factors.gtsam_factors import gravity_factor, noise_model
 from magfg.core.estimate import Estimate
 from magfg.estimators.graph_factors import block_factors
 from magfg.estimators.initializer import GlobalInitializer
 from magfg.estimators.noise import graph_noise, rig_error_covariance, rig_error_terms
 from magfg.estimators.outliers import SampleScreen
+from magfg.estimators.rig_sensitivity import rig_error_rows
 from magfg.estimators.quality import BLOCK_GATE, MAX_REDUCED_CHI2, QualityGate, assess_estimate, inflated
 from magfg.estimators.self_calibration import CalibrationChain, calibrated_block_factors, require_params
 from magfg.core.sample import SampleAccount
 
 
 BIAS_SETTLE = 2.0  # s of IMU chain after which the gyro bias counts as estimated (rest detector)
+START_PRIOR_SCALE = 10.0  # × the σ of a moving fix, as the first key's prior
 
 
 @dataclass(frozen=True)
@@ -124,6 +127,7 @@ class FixedLagLocalizer:
         self._rest = RestDetector(rig.imu)
         self._imu_params = preintegration_params(rig)
         self._reset_graph()
+        _compile_kernels(rig, self.epm_moment)
 
     def _reset_graph(self):
         self._calibration = self._new_calibration_chain()
@@ -138,7 +142,7 @@ class FixedLagLocalizer:
         self._keys_in_graph = 0
         self._last_velocity = np.zeros(3)
         self._start_velocity = np.zeros(3)  # m/s world: the first velocity key's initial value (a moving fix's)
-        self._start_prior = None  # a moving fix's pose prior on the first key: its window's data, left out of the graph
+        self._start_prior = None  # a moving fix's weak pose prior on the first key (its window is left out of the graph)
         self._bias = gtsam.imuBias.ConstantBias()
         self._last_reading = None  # (t, gyro, accel) of the previous key's sample
         self._imu_window = []  # the latest (accel, gyro) readings, for the rest detector
@@ -199,11 +203,15 @@ class FixedLagLocalizer:
             return None
         pose = gtsam.Pose3(gtsam.Rot3(result.rotation), result.position)
         pending, self._pending = self._pending, []
-        if result.velocity is not None:  # the fix is the pose at the end of its window: the graph starts there,
-            pending = [b for b in pending if b.t >= self._attempt_end]  # with the window's information as a prior
+        if result.velocity is not None:  # the fix is the pose at the end of its window: the graph starts there
+            pending = [b for b in pending if b.t >= self._attempt_end]
             self._start_velocity = result.velocity
-            self._start_prior = gtsam.PriorFactorPose3(gtsam.symbol("x", self._key_index), pose,
-                                                       gtsam.noiseModel.Gaussian.Covariance(result.covariance))
+            # A weak prior from the window (σ × START_PRIOR_SCALE) keeps the first key determined when its own
+            # block kept almost no reading, without the window's rig-error-biased fit pulling the track.
+            if result.covariance is not None:
+                self._start_prior = gtsam.PriorFactorPose3(gtsam.symbol("x", self._key_index), pose,
+                                                           gtsam.noiseModel.Gaussian.Covariance(
+                                                               START_PRIOR_SCALE ** 2 * result.covariance))
         self.status = "tracking"
         self.fixes += 1
         # All pending blocks go in one update: with small blocks a single key alone can be
@@ -381,6 +389,17 @@ class FixedLagLocalizer:
                 values.insert(key, value)
         rows = sum(f.dim() for f in self._newest_factors)
         return 2.0 * sum(f.error(values) for f in self._newest_factors), rows
+
+
+def _compile_kernels(rig, epm_moment):
+    """Run the numba kernels of a block update once on a dummy configuration, so that their compilation
+    (seconds, on the first run after an install; cached on disk after it) happens here and not in the
+    first block of a live session."""
+    m = len(epm_moment)
+    far = np.tile([[1.0, 0.0, 0.0]], (1, m, 1)) * (1.0 + np.arange(m))[None, :, None]  # m away from any sensor
+    axis = np.tile([[0.0, 0.0, 1.0]], (1, m, 1))
+    rig_error_rows(np.eye(3), np.zeros(3), far, axis, epm_moment)
+    rig.field_model(np.zeros((1, 3)), far, axis, epm_moment)
 
 
 def _information(covariance):
