@@ -65,7 +65,10 @@ def short():
 @given(seed=st.integers(0, 2**32 - 1), scale=st.floats(-6, 2))
 def test_worst_sigmas_are_those_of_the_inverse_information(seed, scale):
     rng = np.random.default_rng(seed)
-    A = rng.normal(size=(6, 6)) * 10.0 ** rng.uniform(2, 5, size=6)
+    # singular values 10²…10⁵ in random directions: condition numbers up to 10⁶, so that the oracle's
+    # own inverse is exact to far better than the tolerance (a random normal A can be near singular)
+    Q, _ = np.linalg.qr(rng.normal(size=(6, 6)))
+    A = Q * 10.0 ** rng.uniform(2, 5, size=6)
     information = 10.0**scale * (A.T @ A)
     rotation, position = worst_sigmas(information, QualityGate())
     covariance = np.linalg.inv(information)
