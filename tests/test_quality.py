@@ -68,7 +68,7 @@ def test_worst_sigmas_are_those_of_the_inverse_information(seed, scale):
     # singular values 10²…10⁵ in random directions: condition numbers up to 10⁶, so that the oracle's
     # own inverse is exact to far better than the tolerance (a random normal A can be near singular)
     Q, _ = np.linalg.qr(rng.normal(size=(6, 6)))
-    A = Q * 10.0 ** rng.uniform(2, 5, size=6)
+    A = (Q * 10.0 ** rng.uniform(2, 5, size=6)) @ np.linalg.qr(rng.normal(size=(6, 6)))[0].T
     information = 10.0**scale * (A.T @ A)
     rotation, position = worst_sigmas(information, QualityGate())
     covariance = np.linalg.inv(information)
