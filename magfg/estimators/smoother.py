@@ -19,7 +19,7 @@ the block's duration in compute, ``InitializerSettings.budget_fraction``), so th
 makes the smoother fall behind the data. While the IMU says the sensor moves (the rest detector on
 the newest block), the search runs on the latest ``moving_init_window`` s only, with the window's
 motion modelled (``GlobalInitializer.search(moving=True)``), and the graph starts at the end of
-that window with the fix's velocity. If tracking is lost (the newest blocks fit far worse
+that window with the fix's velocity and a weak prior from the fix (``START_PRIOR_SCALE``). If tracking is lost (the newest blocks fit far worse
 than the noise model allows, e.g. after a large unmodelled motion), the smoother restarts the
 search with the most recent blocks, trying the last good pose first.
 
