@@ -317,6 +317,16 @@ class BatchedEKF:
             self.up_world, self._sample_weights, self._gravity_weights, c(last_epm_position))
 
 
+def _compile_kernel(rig, epm_moment):
+    """One update of a throwaway filter on a dummy one-sample block, so that the numba kernel's
+    compilation (seconds, on the first run after an install; cached on disk after it) happens when
+    an online filter is built and not in the first block of a live session."""
+    m = len(epm_moment)
+    far = np.tile([[1.0, 0.0, 0.0]], (1, m, 1)) * (1.0 + np.arange(m))[None, :, None]  # m away from the sensor
+    axis = np.tile([[0.0, 0.0, 1.0]], (1, m, 1))
+    BatchedEKF(rig, 1, epm_moment).update(np.array([[[0.0, 0.0, 9.81]]]), np.full((1, 1, 3), 1e-6), far, axis)
+
+
 class PaperEKF:
     """The paper's EKF, online: push samples one at a time, get an estimate per block.
 
@@ -340,6 +350,7 @@ class PaperEKF:
         if self.block < 1:
             raise ValueError(f"block must be at least 1 sample, got {self.block}")
         self.filter = BatchedEKF(rig, 1, epm_moment, rotation, position)
+        _compile_kernel(rig, self.filter.epm_moment)
         self.gate = gate or EKF_GATE
         self.account = SampleAccount()
         self.screen = SampleScreen(rig)
