@@ -9,7 +9,7 @@ from scipy.spatial.transform import Rotation
 from factors import field_in_sensor, gravity_direction
 from factors.lie import so3_exp
 from magfg.io.recording import RecordingError, read_recording, write_recording
-from magfg.sim.epm_paths import plane_frames, random_epm_paths
+from magfg.sim.epm_paths import random_epm_paths
 from magfg.sim.sensor_motion import MotionSpec
 from magfg.sim.simulator import SimulationSpec, simulate
 
@@ -31,7 +31,7 @@ def test_same_seed_same_recording_other_seed_differs():
 def test_epm_paths_stay_on_their_planes_within_speed_limits(rig, rng, n_epms):
     rate = 50.0
     position, axis = random_epm_paths(rig, n_epms, 2000, rate, rng)
-    centres, in_plane = plane_frames(rig, n_epms)
+    centres, in_plane = rig.plane_frames(n_epms)
     normals = rig.epm.faces[:n_epms]
     offset = position - centres
     np.testing.assert_allclose(np.einsum("nmi,mi->nm", offset, normals), 0.0, atol=1e-12)

@@ -190,6 +190,20 @@ class Rig:
         self.error_budget(name)
         return replace(self, factor_graph=replace(self.factor_graph, assumed_errors=name))
 
+    def plane_frames(self, n_epms):
+        """Centre (m, 3) and in-plane unit axes (m, 2, 3) of each of ``n_epms`` EPMs' motion planes, world frame."""
+        if not 1 <= n_epms <= len(self.epm.faces):
+            raise ValueError(f"the rig defines planes for 1..{len(self.epm.faces)} EPMs, got {n_epms}")
+        normals = self.epm.faces[:n_epms]
+        centres = normals * (self.workspace_side / 2.0 + self.epm.plane_offset)
+        axes = []
+        for normal in normals:
+            helper = np.array([0.0, 0.0, 1.0]) if abs(normal[2]) < 0.9 else np.array([1.0, 0.0, 0.0])
+            u = np.cross(normal, helper)
+            u /= np.linalg.norm(u)
+            axes.append([u, np.cross(normal, u)])
+        return centres, np.array(axes)
+
     def error_budget(self, name):
         try:
             return self.error_budgets[name]

@@ -1,7 +1,7 @@
 """The arms' reachable set and limit-respecting rollouts of their EPM states.
 
 Each EPM's centre moves on a square of half-side ``plane_half_side`` in a plane parallel to one
-workspace face (``magfg.sim.epm_paths.plane_frames``' geometry, recomputed here from the rig);
+workspace face (``Rig.plane_frames``);
 its magnetisation axis turns freely. A rollout steers every EPM towards a target in-plane
 velocity and a target angular velocity per segment, changing each by at most the rig's
 acceleration per sample (so speed never exceeds the target's bound and acceleration never its
@@ -34,17 +34,9 @@ class ArmLimits:
 
     @classmethod
     def from_rig(cls, rig, n_epms):
-        if not 1 <= n_epms <= len(rig.epm.faces):
-            raise ValueError(f"the rig defines planes for 1..{len(rig.epm.faces)} EPMs, got {n_epms}")
-        normals = rig.epm.faces[:n_epms]
-        axes = []
-        for normal in normals:
-            helper = np.array([0.0, 0.0, 1.0]) if abs(normal[2]) < 0.9 else np.array([1.0, 0.0, 0.0])
-            u = np.cross(normal, helper)
-            u /= np.linalg.norm(u)
-            axes.append([u, np.cross(normal, u)])
+        centres, in_plane = rig.plane_frames(n_epms)
         m = rig.epm.motion
-        return cls(centres=normals * (rig.workspace_side / 2.0 + rig.epm.plane_offset), in_plane=np.array(axes),
+        return cls(centres=centres, in_plane=in_plane,
                    half_side=rig.epm.plane_half_side, max_speed=m.max_speed, max_acceleration=m.max_acceleration,
                    max_angular_speed=m.max_angular_speed, max_angular_acceleration=m.max_angular_acceleration)
 

@@ -13,21 +13,6 @@ from factors.lie import so3_exp
 EPM_PATHS = ("random", "planned")  # planned: chosen in the loop by magfg.planning (magfg.sim.simulator)
 
 
-def plane_frames(rig, n_epms):
-    """Centre (m, 3) and in-plane unit axes (m, 2, 3) of each EPM's motion plane, world frame."""
-    if not 1 <= n_epms <= len(rig.epm.faces):
-        raise ValueError(f"the rig defines planes for 1..{len(rig.epm.faces)} EPMs, got {n_epms}")
-    normals = rig.epm.faces[:n_epms]
-    centres = normals * (rig.workspace_side / 2.0 + rig.epm.plane_offset)
-    axes = []
-    for normal in normals:
-        helper = np.array([0.0, 0.0, 1.0]) if abs(normal[2]) < 0.9 else np.array([1.0, 0.0, 0.0])
-        u = np.cross(normal, helper)
-        u /= np.linalg.norm(u)
-        axes.append([u, np.cross(normal, u)])
-    return centres, np.array(axes)
-
-
 def _clip_norm(v, limit):
     norm = np.sqrt(np.sum(v * v, axis=-1, keepdims=True))
     return v * np.minimum(1.0, limit / np.maximum(norm, 1e-300))
@@ -51,7 +36,7 @@ def random_epm_paths(rig, n_epms, n_samples, rate, rng):
     limits = rig.epm.motion
     dt = 1.0 / rate
     half = rig.epm.plane_half_side
-    centres, in_plane = plane_frames(rig, n_epms)
+    centres, in_plane = rig.plane_frames(n_epms)
     uv = rng.uniform(-half, half, size=(n_epms, 2))
     uv_velocity = _clip_norm(rng.normal(size=(n_epms, 2)), limits.max_speed)
     axis0 = rng.normal(size=(n_epms, 3))

@@ -13,7 +13,7 @@ one per sample: ``smooth`` (the ``path`` model over the whole run) or ``independ
 
 import numpy as np
 
-from magfg.sim.epm_paths import plane_frames, random_epm_paths
+from magfg.sim.epm_paths import random_epm_paths
 
 MODELS = ("path", "independent")
 PATHS = {"smooth": "path", "independent": "independent"}  # --paths name -> model
@@ -21,7 +21,7 @@ PATHS = {"smooth": "path", "independent": "independent"}  # --paths name -> mode
 
 def independent_configurations(rig, n_epms, n, rng):
     """n independent EPM configurations: positions (n, m, 3) m and axes (n, m, 3), world."""
-    centres, in_plane = plane_frames(rig, n_epms)
+    centres, in_plane = rig.plane_frames(n_epms)
     half = rig.epm.plane_half_side
     uv = rng.uniform(-half, half, size=(n, n_epms, 2))
     axes = rng.normal(size=(n, n_epms, 3))
