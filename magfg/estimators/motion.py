@@ -179,10 +179,16 @@ class RestDetector:
         return bool(np.sum((np.mean(gyro, axis=0) - bias) ** 2) / variance <= self._gyro_threshold)
 
 
+def imu_testable(block):
+    """Whether a block's IMU readings can be put to the rest test: it has them, and no accelerometer
+    or gyro reading was left out."""
+    return block.accel is not None and block.accel_count == block.received and (block.gyro is None or block.imu_ok)
+
+
 def block_at_rest(detector, block, gyro_bias=None):
     """The rest test (a ``RestDetector``) on one block's own IMU readings: True, False, or None when
-    they cannot tell (no readings, or an accelerometer or gyro reading left out)."""
-    if block.accel is None or block.accel_count < block.received or (block.gyro is not None and not block.imu_ok):
+    they cannot tell (``imu_testable``)."""
+    if not imu_testable(block):
         return None
     return detector.at_rest(block.accel, block.gyro, None if block.gyro is None else gyro_bias)
 

@@ -19,9 +19,10 @@ the block's duration in compute, ``InitializerSettings.budget_fraction``), so th
 makes the smoother fall behind the data. While the IMU says the sensor moves (the rest detector on
 the newest block), the search runs on the latest ``moving_init_window`` s only, with the window's
 motion modelled (``GlobalInitializer.search(moving=True)``), and the graph starts at the end of
-that window with the fix's velocity and a weak prior from the fix (``START_PRIOR_SCALE``). If tracking is lost (the newest blocks fit far worse
-than the noise model allows, e.g. after a large unmodelled motion), the smoother restarts the
-search with the most recent blocks, trying the last good pose first.
+that window with the fix's velocity and a weak prior from the fix (``START_PRIOR_SCALE``). If
+tracking is lost (the newest blocks fit far worse than the noise model allows, e.g. after a large
+unmodelled motion), the smoother restarts the search with the most recent blocks, trying the last
+good pose first.
 
 Every estimate is judged before it is returned (``magfg.estimators.quality``): its own
 block's χ² at the estimate, and the marginal information (inverse covariance) of the key, whose
@@ -42,7 +43,7 @@ import numpy as np
 from magfg.estimators.blocks import BlockBuilder
 from magfg.estimators.imu import bias_prior_sigmas, preintegrate, preintegration_params
 from magfg.estimators.motion import (REST_PROCESS_NOISE_SCALE, REST_WINDOW, RestDetector, block_at_rest,
-                                     constant_velocity_factor, in_block_offsets, moving_block_factor,
+                                     constant_velocity_factor, imu_testable, in_block_offsets, moving_block_factor,
                                      resolve_motion_model)
 from factors.gtsam_factors import gravity_factor, noise_model
 from magfg.core.estimate import Estimate
@@ -118,6 +119,7 @@ class FixedLagLocalizer:
         self.fixes = 0  # number of (re)initializations
         self._pending = []  # blocks waiting for a fix
         self._attempt = None  # the initializer's running ``Search``
+        self._attempt_end = None  # s: the time of the newest block in the running attempt's window
         self._seed = None  # the last good pose, tried first when the track is lost
         self.search_budget = self.initializer.block_budget(self.block / rig.rate)  # work units per block
         # The search's spending: blocks it ran on, work units in all and on its costliest block.
@@ -361,7 +363,7 @@ class FixedLagLocalizer:
 
     def _rest_verdict(self, block):
         """The rest detector on the latest ``REST_WINDOW`` (at least a block's) samples' IMU readings."""
-        if block.accel is None or (block.gyro is not None and not block.imu_ok) or block.accel_count < block.received:
+        if not imu_testable(block):
             self._imu_window = []
             return None
         gyro = block.gyro if block.gyro is not None else [None] * len(block.accel)
