@@ -28,9 +28,10 @@ import numpy as np
 
 from factors.lie import se3_retract, so3_log
 from magfg.estimators.calibrated import corrected_recording
-from magfg.core.estimate import Estimate
+from magfg.core.estimate import OUTLIER_REJECTED, Estimate
 from magfg.core.sample import SampleAccount
 from magfg.estimators.blocks import blocks_of, merge_blocks
+from magfg.estimators.epm_steps import JUDGE_POSITION_SIGMA, JUDGE_ROTATION_SIGMA, distrusted_sides, find_epm_steps
 from magfg.estimators.initializer import GlobalInitializer
 from magfg.estimators.motion import REST_PROCESS_NOISE_SCALE, RestDetector, block_at_rest
 from magfg.estimators.noise import graph_noise, rig_error_covariance, rig_error_terms
@@ -43,6 +44,7 @@ VARIOGRAM_LAGS = (2.0, 20.0)  # s
 MISFIT_REDUCED_CHI2 = MAX_REDUCED_CHI2  # a block the chain fits worse than this is left out of it
 MISFIT_ROUNDS = 8  # solves that each leave out the worst misfits: those within this factor of the worst χ²/dof
 MISFIT_ROUND_SPREAD = 10.0
+STEP_JUDGE_GATE = QualityGate(max_position_sigma=JUDGE_POSITION_SIGMA, max_rotation_sigma=JUDGE_ROTATION_SIGMA)
 _HALF_NORMAL_MEDIAN = 0.4549  # median of χ²(1): median(d²) = 0.4549 σ² for Gaussian d
 _MIN_PAIRS = 10  # pairs of usable poses a lag needs to enter the variogram
 
@@ -204,13 +206,14 @@ def _chain(stack, keys, blocks, rotation, position, density, at_rest, rest_densi
     return levenberg_marquardt(stack, values)
 
 
-def _without_misfits(stack, solved, keys):
+def _without_misfits(stack, solved, keys, trusted):
     """Leave out of the chain the blocks whose data the chain's poses do not explain (wrong EPM
     poses, a motion the motion model does not allow), so that they do not pull their neighbours,
     and solve again; their poses are then the motion model's. (With the rig errors in the noise
     model, a block the chain misfits is wrong data or wrong motion even when some pose of its own
     fits it: a frozen arm report near the EPMs' true states can.) The worst misfits go first, round
-    by round: wrong blocks that pull a stiff chain (a sensor at rest) make their neighbours misfit too."""
+    by round: wrong blocks that pull a stiff chain (a sensor at rest) make their neighbours misfit too.
+    Blocks not ``trusted`` (B,) stay out."""
     dof = np.maximum(stack.rows - 6, 1)
     for _ in range(MISFIT_ROUNDS):
         rotation, position = pose_arrays(solved.values, keys)
@@ -226,7 +229,7 @@ def _without_misfits(stack, solved, keys):
         solved = levenberg_marquardt(stack, solved.values)
     # blocks left out while the chain was still pulled, that fit it now, come back
     chi2, _, _ = stack.normal_equations(*pose_arrays(solved.values, keys))
-    fitting = ~stack.active & (chi2 / dof <= MISFIT_REDUCED_CHI2)
+    fitting = ~stack.active & trusted & (chi2 / dof <= MISFIT_REDUCED_CHI2)
     if fitting.any():
         stack.active[fitting] = True
         solved = levenberg_marquardt(stack, solved.values)
@@ -247,7 +250,8 @@ def batch_refine(recording, rig, block=None, static=False, init_window=4.0, trac
     if block < 1:
         raise ValueError(f"block must be at least 1 sample, got {block}")
     account = SampleAccount()
-    blocks = blocks_of(recording, block, account, rig=rig)
+    steps = find_epm_steps(recording.t, recording.epm_position, recording.epm_axis, rig)
+    blocks = blocks_of(recording, block, account, rig=rig, epm_steps=steps)
     if not blocks:
         raise ValueError(f"the recording has {recording.n_samples} samples, fewer than one block of {block}")
     initializer = initializer or GlobalInitializer(rig, recording.epm_moment)
@@ -263,7 +267,7 @@ def batch_refine(recording, rig, block=None, static=False, init_window=4.0, trac
     at_rest = np.array([bool(block_at_rest(detector, b)) for b in blocks])  # by the IMU's rest test
     noise = graph_noise(rig)
     stack = StackedBlocks(blocks, keys, recording.epm_moment, noise, rig.up_world, field_model=rig.field_model)
-    density = None
+    density, distrusted = None, np.full(len(blocks), None, dtype=object)
     if static:
         values = gtsam.Values()
         values.insert(keys[0], gtsam.Pose3(gtsam.Rot3(init.rotation), init.position))
@@ -276,7 +280,7 @@ def batch_refine(recording, rig, block=None, static=False, init_window=4.0, trac
         # those that determine their pose start the chain there and give its motion density.
         owner = np.arange(len(blocks)) // max(1, int(np.ceil(rig.block / block)))
         first = np.flatnonzero(np.diff(owner, prepend=-1))
-        R, p, _, H = _local_lm(stack, rotation[first], position[first], np.arange(len(blocks)), owner, iterations=4)
+        R, p, chi2, H = _local_lm(stack, rotation[first], position[first], np.arange(len(blocks)), owner, iterations=4)
         alone = determined(H, gate)
         rotation[alone[owner]], position[alone[owner]] = R[owner][alone[owner]], p[owner][alone[owner]]
         ends = np.append(first[1:] - 1, len(blocks) - 1)
@@ -284,9 +288,18 @@ def batch_refine(recording, rig, block=None, static=False, init_window=4.0, trac
                                  MotionDensity(noise.rotation_per_sqrt_second, noise.position_per_sqrt_second))
         rest = np.sqrt(REST_PROCESS_NOISE_SCALE)
         rest_density = MotionDensity(rest * noise.rotation_per_sqrt_second, rest * noise.position_per_sqrt_second)
+        judges = determined(H, STEP_JUDGE_GATE) & (
+            chi2 <= MISFIT_REDUCED_CHI2 * np.maximum(np.bincount(owner, weights=stack.rows) - 6, 1))
+        distrusted = distrusted_sides(steps.lasting, np.array([b.t_samples[0] for b in blocks]),
+                                      np.array([b.t_samples[-1] for b in blocks]), owner, R, p, H, judges)
+        trusted = np.array([reason is None for reason in distrusted])
+        stack.active &= trusted
         solved = _chain(stack, keys, blocks, rotation, position, density, at_rest, rest_density)
-        solved = _without_misfits(stack, solved, keys)
+        solved = _without_misfits(stack, solved, keys, trusted)
     estimates = _checked_estimates(stack, solved, blocks, keys, static, covariances, gate, noise)
+    for estimate, reason in zip(estimates, distrusted):
+        if reason is not None:
+            estimate.quality, estimate.reason = OUTLIER_REJECTED, reason
     estimates = _continuity_checked(estimates, blocks, at_rest, rig)
     sigmas = None if density is None else np.array([density.rotation, density.position])
     return BatchResult(estimates, account, init, count, solved.iterations, solved.error, sigmas)

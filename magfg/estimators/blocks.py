@@ -11,6 +11,7 @@ import numpy as np
 
 from magfg.core.rig import load_rig
 from magfg.core.sample import SampleAccount
+from magfg.estimators.epm_steps import find_epm_steps
 from magfg.estimators.outliers import SampleScreen
 
 
@@ -78,8 +79,9 @@ class BlockBuilder:
     def __len__(self):
         return len(self._samples)
 
-    def add(self, sample):
-        verdict = self.screen.check(sample)
+    def add(self, sample, epm_reverted=False):
+        """Screen ``sample`` and keep it; ``epm_reverted``: it lies inside an EPM step undone later."""
+        verdict = self.screen.check(sample, epm_reverted)
         if self.account is not None:
             self.account.record(sample, verdict)
         self._samples.append(sample)
@@ -116,31 +118,40 @@ class BlockBuilder:
         return block
 
 
-def make_block(samples, account=None, screen=None):
+def make_block(samples, account=None, screen=None, epm_reverted=None):
     """Build a ``Block`` from samples (in time order), counting what is left out in ``account``.
 
     ``screen`` (a ``SampleScreen``) carries the jump tests from one block to the next; without
-    one, a fresh screen of the shipped rig judges this block alone.
+    one, a fresh screen of the shipped rig judges this block alone. ``epm_reverted`` (len(samples),)
+    bool marks samples inside an EPM step undone later (``magfg.estimators.epm_steps``).
     """
     builder = BlockBuilder(screen if screen is not None else SampleScreen(load_rig()), account)
-    for s in samples:
-        builder.add(s)
+    reverted = np.zeros(len(samples), dtype=bool) if epm_reverted is None else epm_reverted
+    for s, r in zip(samples, reverted):
+        builder.add(s, bool(r))
     return builder.build()
 
 
-def blocks_of(recording, block_size, account=None, rig=None):
+def blocks_of(recording, block_size, account=None, rig=None, epm_steps=None):
     """Consecutive blocks of ``block_size`` samples of a recording (a partial tail is dropped and counted).
 
-    One screen of ``rig`` (default: the shipped one) judges the whole recording in order.
+    One screen of ``rig`` (default: the shipped one) judges the whole recording in order; with the
+    whole record at hand, the samples inside EPM steps that are undone later are rejected too
+    (``epm_steps``, an ``EpmSteps`` of the recording; found here when not given).
     """
     if int(block_size) < 1:
         raise ValueError(f"block must be at least 1 sample, got {block_size}")
     block_size = int(block_size)
     account = account if account is not None else SampleAccount()
-    screen = SampleScreen(rig or load_rig())
+    rig = rig or load_rig()
+    screen = SampleScreen(rig)
+    if epm_steps is None:
+        epm_steps = find_epm_steps(recording.t, recording.epm_position, recording.epm_axis, rig)
+    reverted = epm_steps.reverted
     samples = list(recording.samples())
     full = len(samples) // block_size * block_size
-    blocks = [make_block(samples[i:i + block_size], account, screen) for i in range(0, full, block_size)]
+    blocks = [make_block(samples[i:i + block_size], account, screen, reverted[i:i + block_size])
+              for i in range(0, full, block_size)]
     for _ in samples[full:]:
         account.received += 1
         account.drop("incomplete final block")

@@ -18,6 +18,10 @@ usable, or names why not. Checks, each bounded by the rig (data/rig.toml):
 Jump tests compare with the last accepted sample, so one bad sample does not poison the
 next. A genuine step (e.g. a re-registered arm) is accepted again once ``REANCHOR_SAMPLES``
 consecutive samples agree with one another: they become the new reference.
+
+Offline, with the whole record at hand, a step that is later undone is told from a
+re-registration (``magfg.estimators.epm_steps``); the screen then rejects the samples inside it
+as jumps (``check(sample, epm_reverted=True)``) instead of re-anchoring.
 """
 
 import math
@@ -110,11 +114,14 @@ class SampleScreen:
         limit = max(self.field_floor, FIELD_JUMP_RATE * dt * math.hypot(*reference))
         return math.dist(field, reference) > limit
 
-    def check(self, sample):
-        """The ``Verdict`` on ``sample`` (a ``magfg.core.sample.Sample``); saturation flags are judged too."""
-        return Verdict(field=self._field_reason(sample), accel=self._accel_reason(sample))
+    def check(self, sample, epm_reverted=False):
+        """The ``Verdict`` on ``sample`` (a ``magfg.core.sample.Sample``); saturation flags are judged too.
 
-    def _field_reason(self, s):
+        ``epm_reverted``: the sample lies inside an EPM step that is undone later (``magfg.estimators.epm_steps``).
+        """
+        return Verdict(field=self._field_reason(sample, epm_reverted), accel=self._accel_reason(sample))
+
+    def _field_reason(self, s, epm_reverted):
         mag = np.asarray(s.mag, dtype=float).tolist()
         position = np.asarray(s.epm_position, dtype=float).tolist()
         axis = np.asarray(s.epm_axis, dtype=float).tolist()
@@ -124,7 +131,7 @@ class SampleScreen:
             return EPM_IN_WORKSPACE
         if any(abs(math.hypot(*a) - 1.0) > AXIS_TOLERANCE for a in axis):
             return EPM_AXIS_NOT_UNIT
-        if self._epm.check(s.t, (position, axis)):
+        if epm_reverted or self._epm.check(s.t, (position, axis)):
             return EPM_JUMP
         self._epm.accept(s.t, (position, axis))
         if s.mag_saturated:
