@@ -18,7 +18,14 @@ which checks shape and finiteness before handing it over.
 
 The magnetic factors take ``field_model``, the EPMs' world-frame field model
 (``factors.field_model``; default: the point dipole).
+
+Each factor remembers its last linearization (``LastLinearization``): GTSAM's fixed-lag smoother
+re-linearizes every factor of a small window at each update (iSAM2 takes a batch step when most
+variables are affected, as on a short chain), mostly at points that did not change, and a factor
+asked again at the same point returns the same numbers without recomputing them.
 """
+
+import math
 
 import gtsam
 import numpy as np
@@ -32,9 +39,34 @@ def _fill_jacobian(H, J, rows, columns=6, index=0):
     J = np.ascontiguousarray(J, dtype=float)
     if J.shape != (rows, columns):
         raise ValueError(f"factor Jacobian has shape {J.shape}, expected ({rows}, {columns})")
-    if not np.all(np.isfinite(J)):
+    if not math.isfinite(J.sum()):  # a NaN or an infinity anywhere makes the sum non-finite
         raise ValueError("factor Jacobian is not finite")
     H[index] = J
+
+
+class LastLinearization:
+    """A factor's last linearization point (a flat array of its keys' values) and its rows."""
+
+    __slots__ = ("point", "rows")
+
+    def __init__(self):
+        self.point, self.rows = None, None
+
+    def lookup(self, point):
+        """The rows stored for exactly this ``point``, or None."""
+        if self.point is not None and np.array_equal(point, self.point):
+            return self.rows
+        return None
+
+    def store(self, point, rows):
+        self.point, self.rows = point, rows
+        return rows
+
+
+def pose_point(pose):
+    """(R (3, 3), p (3,), the pose as a flat array for ``LastLinearization``) of a gtsam Pose3."""
+    R, p = pose.rotation().matrix(), np.asarray(pose.translation(), dtype=float)
+    return R, p, np.concatenate([R.ravel(), p])
 
 
 def noise_model(sigmas, robust=None, robust_threshold=1.345):
@@ -106,17 +138,19 @@ def stacked_block_factor(key, mag_sensor, epm_position, epm_axis, epm_moment, no
     epm = _frozen(epm_position, epm_axis, epm_moment)
     n = len(measured_field)
     rows = stacked_block_rows(n, with_norm)
+    last = LastLinearization()
 
-    def error(this, values, H):
-        R, p = _pose_arrays(values, this.keys()[0])
+    def linearized(R, p):
         if with_norm:
             field, J_field, norm, J_norm = field_and_norm_in_sensor(R, p, *epm, field_model)
             residual = np.concatenate([norm - measured_norm, (field - measured_field).ravel()])
-            J = np.concatenate([J_norm.reshape(n, 6), J_field.reshape(3 * n, 6)])
-        else:
-            field, J_field = field_in_sensor(R, p, *epm, field_model)
-            residual = (field - measured_field).ravel()
-            J = J_field.reshape(3 * n, 6)
+            return residual, np.concatenate([J_norm.reshape(n, 6), J_field.reshape(3 * n, 6)])
+        field, J_field = field_in_sensor(R, p, *epm, field_model)
+        return (field - measured_field).ravel(), J_field.reshape(3 * n, 6)
+
+    def error(this, values, H):
+        R, p, point = pose_point(values.atPose3(this.keys()[0]))
+        residual, J = last.lookup(point) or last.store(point, linearized(R, p))
         if H is not None:
             _fill_jacobian(H, J, rows)
         return residual
@@ -134,23 +168,20 @@ def calibrated_block_factor(pose_key, offset_key, scale_key, mag_sensor, epm_pos
     epm = _frozen(epm_position, epm_axis, epm_moment)
     n, m = len(measured), len(epm[2])
     offset_jacobian = np.tile(np.eye(3), (n, 1))  # constant: d(reading)/d(offset) = I for every configuration
-    linearized = {}  # the last linearization point and its result: iSAM2 re-eliminating asks for it again
+    last = LastLinearization()
+
+    def linearized(R, p, offset, scale):
+        field, J_pose, _, J_scale = calibrated_field_in_sensor(R, p, *epm, scale, offset, field_model)
+        return (field - measured).ravel(), (J_pose.reshape(3 * n, 6), J_scale.reshape(3 * n, m))
 
     def error(this, values, H):
         keys = this.keys()
-        R, p = _pose_arrays(values, keys[0])
+        R, p, pose = pose_point(values.atPose3(keys[0]))
         offset, scale = values.atVector(keys[1]), values.atVector(keys[2])
         if offset.shape != (3,) or scale.shape != (m,):
             raise ValueError(f"calibration values have shapes {offset.shape} and {scale.shape}, expected (3,) and ({m},)")
-        point = np.concatenate([R.ravel(), p, offset, scale])
-        if H is not None and "point" in linearized and np.array_equal(point, linearized["point"]):
-            residual, jacobians = linearized["result"]
-        else:
-            field, J_pose, _, J_scale = calibrated_field_in_sensor(R, p, *epm, scale, offset, field_model)
-            residual = (field - measured).ravel()
-            jacobians = (J_pose.reshape(3 * n, 6), J_scale.reshape(3 * n, m))
-            if H is not None:
-                linearized.update(point=point, result=(residual, jacobians))
+        point = np.concatenate([pose, offset, scale])
+        residual, jacobians = last.lookup(point) or last.store(point, linearized(R, p, offset, scale))
         if H is not None:
             _fill_jacobian(H, jacobians[0], 3 * n)
             H[1] = offset_jacobian
@@ -160,16 +191,23 @@ def calibrated_block_factor(pose_key, offset_key, scale_key, mag_sensor, epm_pos
     return gtsam.CustomFactor(noise, [pose_key, offset_key, scale_key], error)
 
 
+def _up_rows(R, up_world, measured):
+    predicted, J = gravity_direction(R, up_world)
+    return predicted - measured, J
+
+
 def gravity_factor(key, up_measured_sensor, up_world, noise):
     """Unit up direction measured in the sensor frame (accel / |accel|) against Rᵀ û."""
     measured = np.asarray(up_measured_sensor, dtype=float).copy()
     up_world = np.asarray(up_world, dtype=float).copy()
 
+    last = LastLinearization()
+
     def error(this, values, H):
-        R, _ = _pose_arrays(values, this.keys()[0])
-        predicted, J = gravity_direction(R, up_world)
+        R, _, point = pose_point(values.atPose3(this.keys()[0]))
+        residual, J = last.lookup(point) or last.store(point, _up_rows(R, up_world, measured))
         if H is not None:
             _fill_jacobian(H, J, 3)
-        return predicted - measured
+        return residual
 
     return gtsam.CustomFactor(noise, [key], error)

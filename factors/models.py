@@ -71,10 +71,11 @@ def gravity_direction(R, up_world):
     """
     R = np.asarray(R, dtype=float)
     up_world = np.asarray(up_world, dtype=float)
-    up_world = up_world / np.linalg.norm(up_world, axis=-1, keepdims=True)
-    up_sensor = _rotate_to_sensor(R, np.broadcast_to(up_world, R.shape[:-1]))
-    d_rotation = hat(up_sensor)
-    return up_sensor, np.concatenate([d_rotation, np.zeros_like(d_rotation)], axis=-1)
+    up_world = up_world / np.sqrt(np.sum(up_world * up_world, axis=-1, keepdims=True))
+    up_sensor = _rotate_to_sensor(R, up_world)
+    jacobian = np.zeros(up_sensor.shape + (6,))
+    jacobian[..., :3] = hat(up_sensor)
+    return up_sensor, jacobian
 
 
 def per_epm_fields(position, epm_position, epm_axis, epm_moment, field_model=summed_field_world):

@@ -27,10 +27,12 @@ acceleration far beyond the accelerometer's.
 """
 
 import gtsam
+import numba
 import numpy as np
 from scipy.stats import chi2
 
-from factors.gtsam_factors import _fill_jacobian
+from factors.compiled_rows import kernel_spec, raise_for_status, summed_field_gradient
+from factors.gtsam_factors import LastLinearization, _fill_jacobian, pose_point
 from factors.lie import hat, so3_exp
 from factors.models import field_in_sensor
 
@@ -94,31 +96,97 @@ def sample_poses(R, p, v, offsets):
     return R @ D, p + c @ R.T - tau[:, None] * v + w
 
 
+@numba.njit(cache=True)
+def _times(a, b):
+    """a b of two 3 × 3 matrices."""
+    out = np.zeros((3, 3))
+    for i in range(3):
+        for j in range(3):
+            for k in range(3):
+                out[i, j] += a[i, k] * b[k, j]
+    return out
+
+
+@numba.njit(cache=True)
+def _hat(v):
+    return np.array([[0.0, -v[2], v[1]], [v[2], 0.0, -v[0]], [-v[1], v[0], 0.0]])
+
+
+@numba.njit(cache=True)
+def _moving_rows(R, p, v, tau, D, c, w, epm_position, epm_axis, epm_moment, kind, radius, length):
+    """``moving_block_factor``'s predicted field (k, 3) T sensor frame, its Jacobians on the key's pose
+    (k, 3, 6) and velocity (k, 3, 3), and a status code (``factors.compiled_rows``): the numbers of
+    ``sample_poses`` and ``factors.models.field_in_sensor`` chained as in the factor, compiled."""
+    k = tau.shape[0]
+    Ri = np.empty((k, 3, 3))
+    points = np.empty((k, 3))
+    for i in range(k):
+        Ri[i] = _times(R, D[i])
+        for a in range(3):
+            points[i, a] = p[a] + R[a, 0] * c[i, 0] + R[a, 1] * c[i, 1] + R[a, 2] * c[i, 2] - tau[i] * v[a] + w[i, a]
+    field_world, gradient_world, status = summed_field_gradient(points, epm_position, epm_axis, epm_moment,
+                                                                kind, radius, length)
+    field, J_pose, J_velocity = np.empty((k, 3)), np.empty((k, 3, 6)), np.empty((k, 3, 3))
+    for i in range(k):
+        Ri_T = Ri[i].T.copy()
+        D_T = D[i].T.copy()
+        sensor = Ri_T @ field_world[i]
+        J_v = _times(_times(Ri_T, gradient_world[i]), Ri[i])  # d/d(translation along the sample's axes)
+        J_vD = _times(J_v, D_T)
+        J_pose[i, :, :3] = _times(_hat(sensor), D_T) - _times(J_vD, _hat(c[i]))
+        J_pose[i, :, 3:] = J_vD
+        J_velocity[i] = -tau[i] * _times(J_v, Ri_T)
+        field[i] = sensor
+    return field, J_pose, J_velocity, status
+
+
+def compile_moving_rows(field_model, epm_position, epm_axis, epm_moment):
+    """Run ``moving_block_factor``'s compiled kernel once on one configuration (epm_position,
+    epm_axis (1, m, 3) world, away from the origin), so that numba compiles it before any data
+    arrive; nothing for a field model it does not compile."""
+    spec = kernel_spec(field_model)
+    if spec is not None:
+        _moving_rows(np.eye(3), np.zeros(3), np.zeros(3), np.zeros(1), np.eye(3)[None], np.zeros((1, 3)),
+                     np.zeros((1, 3)), np.asarray(epm_position, dtype=float), np.asarray(epm_axis, dtype=float),
+                     np.asarray(epm_moment, dtype=float), *spec)
+
+
 def moving_block_factor(pose_key, velocity_key, block, offsets, epm_moment, noise, field_model):
     """The block's field rows (3k) with configuration i at its own pose (``sample_poses``), on the
-    keys (Pose3, Vector3 velocity m/s world)."""
+    keys (Pose3, Vector3 velocity m/s world). Field models of ``factors.compiled_rows`` run compiled."""
     measured = np.array(block.mag, dtype=float)
     epm_position, epm_axis = np.array(block.epm_position, dtype=float), np.array(block.epm_axis, dtype=float)
     epm_moment = np.array(epm_moment, dtype=float)
-    tau, D, c, _ = (np.array(o, dtype=float) for o in offsets)
+    tau, D, c, w = (np.array(o, dtype=float) for o in offsets)
     D_T = np.swapaxes(D, -1, -2)
     rows = 3 * len(measured)
+    spec = kernel_spec(field_model)
+    last = LastLinearization()
 
-    def error(this, values, H):
-        keys = this.keys()
-        pose = values.atPose3(keys[0])
-        R, p = pose.rotation().matrix(), np.asarray(pose.translation())
-        v = values.atVector(keys[1])
-        Ri, pi = sample_poses(R, p, v, offsets)
-        field, J = field_in_sensor(Ri, pi, epm_position, epm_axis, epm_moment, field_model)
-        if H is not None:
+    def linearized(R, p, v):
+        if spec is not None:
+            field, J_pose, J_velocity, status = _moving_rows(np.ascontiguousarray(R), p, v, tau, D, c, w, epm_position,
+                                                             epm_axis, epm_moment, *spec)
+            raise_for_status(status)
+        else:
+            Ri, pi = sample_poses(R, p, v, (tau, D, c, w))
+            field, J = field_in_sensor(Ri, pi, epm_position, epm_axis, epm_moment, field_model)
             J_w, J_v = J[..., :3], J[..., 3:]
             J_vD = J_v @ D_T
             J_pose = np.concatenate([J_w @ D_T - J_vD @ hat(c), J_vD], axis=-1)
             J_velocity = -tau[:, None, None] * (J_v @ np.swapaxes(Ri, -1, -2))
-            _fill_jacobian(H, J_pose.reshape(rows, 6), rows)
-            _fill_jacobian(H, J_velocity.reshape(rows, 3), rows, 3, index=1)
-        return (field - measured).ravel()
+        return (field - measured).ravel(), J_pose.reshape(rows, 6), J_velocity.reshape(rows, 3)
+
+    def error(this, values, H):
+        keys = this.keys()
+        R, p, pose = pose_point(values.atPose3(keys[0]))
+        v = np.asarray(values.atVector(keys[1]), dtype=float)
+        point = np.concatenate([pose, v])
+        residual, J_pose, J_velocity = last.lookup(point) or last.store(point, linearized(R, p, v))
+        if H is not None:
+            _fill_jacobian(H, J_pose, rows)
+            _fill_jacobian(H, J_velocity, rows, 3, index=1)
+        return residual
 
     return gtsam.CustomFactor(noise, [pose_key, velocity_key], error)
 
@@ -128,19 +196,29 @@ def constant_velocity_factor(previous_pose, previous_velocity, pose, dt, sigmas)
     ``sigmas`` (6,): the orientation's random walk and the position's integrated velocity noise."""
     dt = float(dt)
 
+    velocity_jacobian = np.zeros((6, 3))
+    velocity_jacobian[3:] = -dt * np.eye(3)
+    last = LastLinearization()
+
+    def linearized(Ra, pa, Rb, pb, v):
+        relative = Ra.T @ Rb
+        residual = np.concatenate([gtsam.Rot3.Logmap(gtsam.Rot3(relative)), pb - pa - dt * v])
+        first, second = np.zeros((6, 6)), np.zeros((6, 6))
+        first[:3, :3] = -relative.T
+        first[3:, 3:] = -Ra
+        second[:3, :3] = np.eye(3)
+        second[3:, 3:] = Rb
+        return residual, first, second
+
     def error(this, values, H):
         keys = this.keys()
-        a, b = values.atPose3(keys[0]), values.atPose3(keys[1])
-        v = values.atVector(keys[2])
-        Ra, Rb = a.rotation().matrix(), b.rotation().matrix()
-        relative = gtsam.Rot3(Ra.T @ Rb)
-        residual = np.concatenate([gtsam.Rot3.Logmap(relative),
-                                   np.asarray(b.translation()) - np.asarray(a.translation()) - v * dt])
+        Ra, pa, a = pose_point(values.atPose3(keys[0]))
+        Rb, pb, b = pose_point(values.atPose3(keys[1]))
+        v = np.asarray(values.atVector(keys[2]), dtype=float)
+        point = np.concatenate([a, b, v])
+        residual, first, second = last.lookup(point) or last.store(point, linearized(Ra, pa, Rb, pb, v))
         if H is not None:
-            zero = np.zeros((3, 3))
-            H[0] = np.block([[-relative.matrix().T, zero], [zero, -Ra]])
-            H[1] = np.block([[np.eye(3), zero], [zero, Rb]])
-            H[2] = np.vstack([zero, -dt * np.eye(3)])
+            H[0], H[1], H[2] = first, second, velocity_jacobian
         return residual
 
     return gtsam.CustomFactor(gtsam.noiseModel.Diagonal.Sigmas(np.asarray(sigmas, dtype=float)),

@@ -19,28 +19,8 @@ cost about 1 ms in every smoother update, mostly in the overhead of small-array 
 import numba
 import numpy as np
 
+from factors.compiled_rows import dipole_kernel
 from factors.dipole import MU0_OVER_4PI
-
-
-@numba.njit(cache=True)
-def _dipole(r, moment_vector):
-    """Field (3,) T and gradient (3, 3) T/m of a dipole of moment vector μ0/4π·m (T·m³) at offset r (m)."""
-    d2 = r[0] * r[0] + r[1] * r[1] + r[2] * r[2]
-    inv_d2 = 1.0 / d2
-    inv_d3 = inv_d2 * np.sqrt(inv_d2)
-    r_dot_m = r[0] * moment_vector[0] + r[1] * moment_vector[1] + r[2] * moment_vector[2]
-    field = np.empty(3)
-    for a in range(3):
-        field[a] = inv_d3 * (3.0 * r_dot_m * inv_d2 * r[a] - moment_vector[a])
-    k5 = 3.0 * inv_d3 * inv_d2
-    gradient = np.empty((3, 3))
-    for a in range(3):
-        h_a = moment_vector[a] - 2.5 * r_dot_m * inv_d2 * r[a]
-        for b in range(3):
-            h_b = moment_vector[b] - 2.5 * r_dot_m * inv_d2 * r[b]
-            gradient[a, b] = k5 * (r[a] * h_b + h_a * r[b])
-        gradient[a, a] += k5 * r_dot_m
-    return field, gradient
 
 
 @numba.njit(cache=True)
@@ -64,15 +44,15 @@ def _rows(R, p, epm_position, epm_axis, scaled_moment):
         for j in range(m):
             r = p - epm_position[i, j]
             axis = epm_axis[i, j]
-            field, gradient = _dipole(r, scaled_moment[j] * axis)
+            field, gradient = dipole_kernel(r, scaled_moment[j] * axis)
             total += field
             total_gradient += gradient
             column = 6 * j
             J_errors[i, :, column:column + 3] = -(R_T @ gradient)
             J_errors[i, :, column + 3] = R_T @ field
             first, second = _perpendiculars(axis)
-            J_errors[i, :, column + 4] = R_T @ _dipole(r, scaled_moment[j] * first)[0]
-            J_errors[i, :, column + 5] = R_T @ _dipole(r, scaled_moment[j] * second)[0]
+            J_errors[i, :, column + 4] = R_T @ dipole_kernel(r, scaled_moment[j] * first)[0]
+            J_errors[i, :, column + 5] = R_T @ dipole_kernel(r, scaled_moment[j] * second)[0]
         sensor = R_T @ total
         hall = 6 * m
         for c in range(3):

@@ -43,7 +43,7 @@ import numpy as np
 from magfg.estimators.blocks import BlockBuilder
 from magfg.estimators.imu import bias_prior_sigmas, preintegrate, preintegration_params
 from magfg.estimators.motion import (REST_PROCESS_NOISE_SCALE, REST_WINDOW, RestDetector, block_at_rest,
-                                     constant_velocity_factor, imu_testable, in_block_offsets, moving_block_factor,
+                                     compile_moving_rows, constant_velocity_factor, imu_testable, in_block_offsets, moving_block_factor,
                                      resolve_motion_model)
 from factors.gtsam_factors import gravity_factor, noise_model
 from magfg.core.estimate import Estimate
@@ -72,7 +72,7 @@ class SmootherSettings:
     moving_init_window: float = 0.8  # s, the same while the IMU says the sensor moves (the window's motion is modelled)
     lost_reduced_chi2: float = MAX_REDUCED_CHI2  # a block fitting worse than this is an outlier ...
     lost_after: int = 3  # ... and this many in a row mean the track is lost
-    relinearize_threshold: float = 1e-3  # rad / m, iSAM2
+    relinearize_threshold: float = 1e-3  # rad / m, iSAM2 (velocity keys: over the block's span, _relinearize_thresholds)
     gate: QualityGate = BLOCK_GATE  # the check of every estimate
     self_calibrate: bool = False  # estimate the Hall offset and EPM moment scales as slowly varying keys
     motion_model: str = "auto"  # "auto", "imu", "constant_velocity" or "random_walk" (magfg.estimators.motion)
@@ -134,7 +134,7 @@ class FixedLagLocalizer:
     def _reset_graph(self):
         self._calibration = self._new_calibration_chain()
         params = gtsam.ISAM2Params()
-        params.setRelinearizeThreshold(self.settings.relinearize_threshold)
+        params.setRelinearizeThreshold(self._relinearize_thresholds())
         self._smoother = gtsam.IncrementalFixedLagSmoother(self.settings.lag, params)
         self._key_index = 0
         self._last_key = None
@@ -150,6 +150,21 @@ class FixedLagLocalizer:
         self._imu_window = []  # the latest (accel, gyro) readings, for the rest detector
         self._newest_factors = []
         self._recent = []  # (t, rig_error_terms) of the blocks within the lag: the rig errors' share of the covariance
+
+    def _relinearize_thresholds(self):
+        """iSAM2's relinearization threshold per key type. Poses, biases and calibration keys take
+        ``relinearize_threshold`` (rad, m and their own units). A velocity key moves a block's samples by
+        τ·δv (τ ≤ the block's span), so its threshold is the pose's over that span (at least a sample
+        interval): relinearizing for less would not move any sample by the pose's threshold, and for
+        blocks of one sample (τ = 0) the velocity enters only the linear constant-velocity rows."""
+        threshold = self.settings.relinearize_threshold
+        span = max(self.block - 1, 1) / self.rig.rate
+        thresholds = gtsam.ISAM2ThresholdMap()
+        dimensions = {"x": 6, "b": 6, "o": 3, "s": len(self.epm_moment)}
+        for kind, dimension in dimensions.items():
+            thresholds.insert((kind, np.full(dimension, threshold)))
+        thresholds.insert(("v", np.full(3, threshold / span)))
+        return thresholds
 
     def _new_calibration_chain(self):
         """None without self-calibration; else the chain of a fresh graph: from the reported rig at
@@ -402,6 +417,7 @@ def _compile_kernels(rig, epm_moment):
     axis = np.tile([[0.0, 0.0, 1.0]], (1, m, 1))
     rig_error_rows(np.eye(3), np.zeros(3), far, axis, epm_moment)
     rig.field_model(np.zeros((1, 3)), far, axis, epm_moment)
+    compile_moving_rows(rig.field_model, far, axis, epm_moment)
 
 
 def _information(covariance):
