@@ -13,6 +13,7 @@ same machine load. Run: python benchmarks/bench_cylinder.py [--latency-poses 3]
 """
 
 import argparse
+import itertools
 import os
 import subprocess
 import sys
@@ -69,18 +70,26 @@ def best_seconds(calls, number):
 
 
 def linearization_seconds(models, rig, rng, n=20):
+    """Seconds of one linearization of the stacked block factor per model, with and without norm
+    rows. The calls alternate between two poses: a factor linearized again at its last point returns
+    its remembered rows (factors.gtsam_factors.LastLinearization), which is not what is timed here."""
     key = gtsam.symbol("x", 0)
     _, epm_position, epm_axis, moment = scene(rig, n, rng)
-    values = gtsam.Values()
     rotation = gtsam.Rot3(Rotation.random(random_state=rng).as_matrix())
-    values.insert(key, gtsam.Pose3(rotation, np.array([0.01, -0.02, 0.03])))
+    poses = [gtsam.Pose3(rotation, np.array([0.01, -0.02, 0.03]) + shift) for shift in (0.0, 1e-4)]
+    alternating = []
+    for pose in poses:
+        alternating.append(gtsam.Values())
+        alternating[-1].insert(key, pose)
+    values = alternating[0]
+    turn = itertools.cycle(alternating)
     calls = {}
     for with_norm in (False, True):
         for name, model in models.items():
             mag = model(values.atPose3(key).translation(), epm_position, epm_axis, moment)[0]
             noise = noise_model(np.full(stacked_block_rows(n, with_norm), 3e-6))
             factor = stacked_block_factor(key, mag, epm_position, epm_axis, moment, noise, with_norm, field_model=model)
-            calls[(name, with_norm)] = lambda factor=factor: factor.linearize(values)
+            calls[(name, with_norm)] = lambda factor=factor: factor.linearize(next(turn))
     return best_seconds(calls, number=200)
 
 

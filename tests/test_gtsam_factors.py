@@ -128,3 +128,23 @@ def test_jacobian_of_wrong_shape_is_refused_before_gtsam_sees_it():
     with pytest.raises(ValueError, match="not finite"):
         _fill_jacobian(H, np.full((3, 6), np.nan), 3)
     assert H[0] is None
+
+
+def test_a_remembered_linearization_is_never_stale(scene, rng):
+    """Linearized at A, then B, then A again: each time the rows of a fresh factor at that point."""
+    s = scene
+
+    def fresh():
+        return [stacked_block_factor(KEY, s["mag"], s["epm_position"], s["epm_axis"], s["moment"],
+                                     noise_model([3e-6] * 15), False),
+                gravity_factor(KEY, np.array([0.0, 0.0, 1.0]), np.array([0.0, 0.0, 1.0]), noise_model([1e-3] * 3))]
+
+    moved = gtsam.Values()
+    moved.insert(KEY, s["pose"].retract(1e-3 * rng.normal(size=6)))
+    remembering = fresh()
+    for values in (s["values"], moved, s["values"], s["values"], moved):
+        for factor, reference in zip(remembering, fresh()):
+            (A, b), (A_fresh, b_fresh) = factor.linearize(values).jacobian(), reference.linearize(values).jacobian()
+            np.testing.assert_array_equal(A, A_fresh)
+            np.testing.assert_array_equal(b, b_fresh)
+            np.testing.assert_array_equal(factor.unwhitenedError(values), reference.unwhitenedError(values))
