@@ -226,7 +226,7 @@ def test_the_gate_alone_flags_a_wild_reading_the_screen_let_through(rig, clean, 
     mag[300] = [0.9, 0.0, 0.0]
     recording = replace(clean, mag=mag)
     estimator = ESTIMATORS[method](rig, recording.epm_moment)
-    estimator.screen.check = lambda sample: outliers.Verdict()
+    estimator.screen.check = lambda sample, epm_reverted=False: outliers.Verdict()
     estimates = [e for s in recording.samples() if (e := estimator.push(s)) is not None]
     hit = [e for e in estimates if e.t == recording.t[319]]
     assert hit and not hit[0].ok

@@ -26,6 +26,8 @@ freedom). Both thresholds are the 99.9 % quantiles, so a sensor at rest is calle
 acceleration far beyond the accelerometer's.
 """
 
+import math
+
 import gtsam
 import numba
 import numpy as np
@@ -33,7 +35,7 @@ from scipy.stats import chi2
 
 from factors.compiled_rows import kernel_spec, raise_for_status, summed_field_gradient
 from factors.gtsam_factors import LastLinearization, _fill_jacobian, pose_point
-from factors.lie import hat, so3_exp
+from factors.lie import hat
 from factors.models import field_in_sensor
 
 MOTION_MODELS = ("auto", "imu", "constant_velocity", "random_walk")
@@ -66,28 +68,51 @@ def in_block_offsets(block, gravity_world, bias=None, with_imu=True):
     if not with_imu or block.gyro is None or block.t_samples is None:
         return tau, np.broadcast_to(np.eye(3), (k, 3, 3)), np.zeros((k, 3)), np.zeros((k, 3))
     bias = bias or gtsam.imuBias.ConstantBias()
-    gyro = block.gyro - bias.gyroscope()
-    accel = block.accel - bias.accelerometer()
-    dts = np.diff(block.t_samples)
-    steps = so3_exp(0.5 * (gyro[:-1] + gyro[1:]) * dts[:, None])
-    # forward from the block's first sample: ΔR, Δv, Δp (trapezoid specific force, as magfg.estimators.imu)
-    n = len(block.t_samples)
-    dR = np.empty((n, 3, 3))
-    dR[0] = np.eye(3)
-    for j in range(n - 1):
-        dR[j + 1] = dR[j] @ steps[j]
-    a = np.einsum("nij,nj->ni", dR[:-1], 0.5 * (accel[:-1] + np.einsum("nij,nj->ni", steps, accel[1:])))
-    dv = np.concatenate([np.zeros((1, 3)), np.cumsum(a * dts[:, None], axis=0)])
-    dp = np.concatenate([np.zeros((1, 3)), np.cumsum(dv[:-1] * dts[:, None] + 0.5 * a * (dts ** 2)[:, None], axis=0)])
-    i = block.field_index
-    Ri_T = np.swapaxes(dR[i], -1, -2)
-    dR_ik = Ri_T @ dR[-1]
-    dv_ik = np.einsum("kij,kj->ki", Ri_T, dv[-1] - dv[i])
-    dp_ik = np.einsum("kij,kj->ki", Ri_T, dp[-1] - dp[i] - dv[i] * tau[:, None])
-    D = np.swapaxes(dR_ik, -1, -2)
-    c = np.einsum("kij,kj->ki", D, dv_ik * tau[:, None] - dp_ik)
+    D, c = _imu_offsets(np.asarray(block.t_samples, dtype=float), np.asarray(block.gyro - bias.gyroscope(), dtype=float),
+                        np.asarray(block.accel - bias.accelerometer(), dtype=float),
+                        np.asarray(block.field_index, dtype=np.int64), np.asarray(tau, dtype=float))
     w = 0.5 * np.asarray(gravity_world, dtype=float) * (tau ** 2)[:, None]
     return tau, D, c, w
+
+
+@numba.njit(cache=True)
+def _so3_exp(phi):
+    """Exp(φ) (3, 3) of a rotation vector (rad): Rodrigues, with ``factors.lie.so3_exp``'s series below 1e-8 rad."""
+    theta = math.sqrt(phi[0] * phi[0] + phi[1] * phi[1] + phi[2] * phi[2])
+    if theta < 1e-8:
+        a, b = 1.0 - theta * theta / 6.0, 0.5 - theta * theta / 24.0
+    else:
+        a, b = math.sin(theta) / theta, (1.0 - math.cos(theta)) / (theta * theta)
+    W = _hat(phi)
+    return np.eye(3) + a * W + b * _times(W, W)
+
+
+@numba.njit(cache=True)
+def _imu_offsets(t, gyro, accel, field_index, tau):
+    """D (k, 3, 3) and c (k, 3) m of the in-block offsets (module docstring) from the block's bias-corrected
+    readings gyro (n, 3) rad/s and accel (n, 3) m/s² at times t (n,) s: ΔR, Δv, Δp integrated forward from
+    the block's first sample (midpoint rotation, trapezoid specific force, as magfg.estimators.imu)."""
+    n, k = t.shape[0], field_index.shape[0]
+    dR = np.empty((n, 3, 3))
+    dv, dp = np.zeros((n, 3)), np.zeros((n, 3))
+    dR[0] = np.eye(3)
+    for j in range(n - 1):
+        dt = t[j + 1] - t[j]
+        step = _so3_exp(0.5 * (gyro[j] + gyro[j + 1]) * dt)
+        dR[j + 1] = _times(dR[j], step)
+        a = dR[j] @ (0.5 * (accel[j] + step @ accel[j + 1]))
+        dp[j + 1] = dp[j] + dv[j] * dt + 0.5 * a * dt * dt
+        dv[j + 1] = dv[j] + a * dt
+    D, c = np.empty((k, 3, 3)), np.empty((k, 3))
+    for q in range(k):
+        i = field_index[q]
+        Ri_T = dR[i].T.copy()
+        D_T = _times(Ri_T, dR[n - 1])  # ΔR_ik
+        D[q] = D_T.T
+        dv_ik = Ri_T @ (dv[n - 1] - dv[i])
+        dp_ik = Ri_T @ (dp[n - 1] - dp[i] - dv[i] * tau[q])
+        c[q] = D[q] @ (dv_ik * tau[q] - dp_ik)
+    return D, c
 
 
 def sample_poses(R, p, v, offsets):

@@ -72,7 +72,8 @@ class SmootherSettings:
     moving_init_window: float = 0.8  # s, the same while the IMU says the sensor moves (the window's motion is modelled)
     lost_reduced_chi2: float = MAX_REDUCED_CHI2  # a block fitting worse than this is an outlier ...
     lost_after: int = 3  # ... and this many in a row mean the track is lost
-    relinearize_threshold: float = 1e-3  # rad / m, iSAM2 (velocity keys: over the block's span, _relinearize_thresholds)
+    relinearize_threshold: float = 1e-3  # m, iSAM2's for positions and the other keys' base (_relinearize_thresholds)
+    relinearize_rotation: float = 1e-2  # rad, iSAM2's for orientations
     gate: QualityGate = BLOCK_GATE  # the check of every estimate
     self_calibrate: bool = False  # estimate the Hall offset and EPM moment scales as slowly varying keys
     motion_model: str = "auto"  # "auto", "imu", "constant_velocity" or "random_walk" (magfg.estimators.motion)
@@ -152,16 +153,23 @@ class FixedLagLocalizer:
         self._recent = []  # (t, rig_error_terms) of the blocks within the lag: the rig errors' share of the covariance
 
     def _relinearize_thresholds(self):
-        """iSAM2's relinearization threshold per key type. Poses, biases and calibration keys take
-        ``relinearize_threshold`` (rad, m and their own units). A velocity key moves a block's samples by
-        τ·δv (τ ≤ the block's span), so its threshold is the pose's over that span (at least a sample
-        interval): relinearizing for less would not move any sample by the pose's threshold, and for
-        blocks of one sample (τ = 0) the velocity enters only the linear constant-velocity rows."""
-        threshold = self.settings.relinearize_threshold
+        """iSAM2's relinearization threshold per key type and dimension: how far a key may move from
+        its linearization point before its factors are linearized again.
+
+        The field rows' second-order error after a move is what matters. For a position move δ at a
+        distance r from an EPM it is about 6 (δ/r)² |B|: 5 µT for ``relinearize_threshold`` = 1 mm at
+        r = 0.15 m and 20 mT, 5 % of the magnetometer noise. For a turn θ it is |B| θ²/2: 1 µT for
+        ``relinearize_rotation`` = 0.01 rad (and θ²/2 = 5·10⁻⁵ on the unit up direction, 5 % of its
+        noise), so orientations take a threshold ten times looser; a window whose heading settles by
+        a few mrad per sample would otherwise be linearized anew at every update. A velocity key moves
+        a block's samples by τ·δv (τ ≤ the block's span), so its threshold is the position's over that
+        span (at least a sample interval; with blocks of one sample it enters only the linear
+        constant-velocity rows). Biases and calibration keys take ``relinearize_threshold``."""
+        threshold, rotation = self.settings.relinearize_threshold, self.settings.relinearize_rotation
         span = max(self.block - 1, 1) / self.rig.rate
         thresholds = gtsam.ISAM2ThresholdMap()
-        dimensions = {"x": 6, "b": 6, "o": 3, "s": len(self.epm_moment)}
-        for kind, dimension in dimensions.items():
+        thresholds.insert(("x", np.r_[np.full(3, rotation), np.full(3, threshold)]))
+        for kind, dimension in {"b": 6, "o": 3, "s": len(self.epm_moment)}.items():
             thresholds.insert((kind, np.full(dimension, threshold)))
         thresholds.insert(("v", np.full(3, threshold / span)))
         return thresholds
