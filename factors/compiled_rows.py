@@ -34,6 +34,26 @@ def kernel_spec(field_model):
 
 
 @numba.njit(cache=True)
+def mat3(a, b):
+    """a b of two 3 × 3 matrices, as plain loops (numba's @ calls BLAS: microseconds on 3 × 3)."""
+    out = np.zeros((3, 3))
+    for i in range(3):
+        for j in range(3):
+            for k in range(3):
+                out[i, j] += a[i, k] * b[k, j]
+    return out
+
+
+@numba.njit(cache=True)
+def mat3_vec(a, v):
+    """a v of a 3 × 3 matrix and a 3-vector."""
+    out = np.empty(3)
+    for i in range(3):
+        out[i] = a[i, 0] * v[0] + a[i, 1] * v[1] + a[i, 2] * v[2]
+    return out
+
+
+@numba.njit(cache=True)
 def dipole_kernel(r, moment_vector):
     """Field (3,) T and gradient (3, 3) T/m of a dipole of moment vector μ0/4π·m (T·m³) at offset r (m)."""
     d2 = r[0] * r[0] + r[1] * r[1] + r[2] * r[2]

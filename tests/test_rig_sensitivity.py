@@ -8,7 +8,7 @@ from scipy.spatial.transform import Rotation
 
 from factors.dipole import summed_field_world
 from factors.models import field_in_sensor
-from magfg.estimators.rig_sensitivity import rig_error_rows
+from magfg.estimators.rig_sensitivity import rig_error_information, rig_error_rows
 
 STEP = 1e-6  # relative or absolute (m, rad) perturbation of the central differences
 
@@ -78,3 +78,13 @@ def test_the_sensitivities_match_central_differences_of_the_perturbed_rig(seed):
 
     _, expected_pose = field_in_sensor(rotation, position, epm_position, axis, moment)
     np.testing.assert_allclose(J_pose, expected_pose, rtol=1e-10, atol=1e-15)
+
+
+def test_the_weighted_information_is_the_products_of_the_weighted_rows(rng):
+    rotation, position, epm_position, axis, moment = scene(rng)
+    weight = rng.uniform(1e3, 1e4, size=(len(epm_position), 3))
+    J_pose, J_errors = rig_error_rows(rotation, position, epm_position, axis, moment)
+    A, B = (J_pose * weight[..., None]).reshape(-1, 6), (J_errors * weight[..., None]).reshape(-1, J_errors.shape[-1])
+    information, cross = rig_error_information(rotation, position, epm_position, axis, moment, weight)
+    np.testing.assert_allclose(information, A.T @ A, rtol=1e-12)
+    np.testing.assert_allclose(cross, A.T @ B, rtol=1e-11, atol=1e-12 * np.abs(A.T @ B).max())

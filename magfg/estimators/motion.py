@@ -33,10 +33,11 @@ import numba
 import numpy as np
 from scipy.stats import chi2
 
-from factors.compiled_rows import kernel_spec, raise_for_status, summed_field_gradient
+from factors.compiled_rows import kernel_spec, mat3, mat3_vec, raise_for_status, summed_field_gradient
 from factors.gtsam_factors import LastLinearization, _fill_jacobian, pose_point
 from factors.lie import hat
 from factors.models import field_in_sensor
+from magfg.estimators.blocks import Block
 
 MOTION_MODELS = ("auto", "imu", "constant_velocity", "random_walk")
 REST_QUANTILE = 0.999  # of both rest tests
@@ -84,7 +85,7 @@ def _so3_exp(phi):
     else:
         a, b = math.sin(theta) / theta, (1.0 - math.cos(theta)) / (theta * theta)
     W = _hat(phi)
-    return np.eye(3) + a * W + b * _times(W, W)
+    return np.eye(3) + a * W + b * mat3(W, W)
 
 
 @numba.njit(cache=True)
@@ -99,19 +100,19 @@ def _imu_offsets(t, gyro, accel, field_index, tau):
     for j in range(n - 1):
         dt = t[j + 1] - t[j]
         step = _so3_exp(0.5 * (gyro[j] + gyro[j + 1]) * dt)
-        dR[j + 1] = _times(dR[j], step)
-        a = dR[j] @ (0.5 * (accel[j] + step @ accel[j + 1]))
+        dR[j + 1] = mat3(dR[j], step)
+        a = mat3_vec(dR[j], 0.5 * (accel[j] + mat3_vec(step, accel[j + 1])))
         dp[j + 1] = dp[j] + dv[j] * dt + 0.5 * a * dt * dt
         dv[j + 1] = dv[j] + a * dt
     D, c = np.empty((k, 3, 3)), np.empty((k, 3))
     for q in range(k):
         i = field_index[q]
         Ri_T = dR[i].T.copy()
-        D_T = _times(Ri_T, dR[n - 1])  # ΔR_ik
+        D_T = mat3(Ri_T, dR[n - 1])  # ΔR_ik
         D[q] = D_T.T
-        dv_ik = Ri_T @ (dv[n - 1] - dv[i])
-        dp_ik = Ri_T @ (dp[n - 1] - dp[i] - dv[i] * tau[q])
-        c[q] = D[q] @ (dv_ik * tau[q] - dp_ik)
+        dv_ik = mat3_vec(Ri_T, dv[n - 1] - dv[i])
+        dp_ik = mat3_vec(Ri_T, dp[n - 1] - dp[i] - dv[i] * tau[q])
+        c[q] = mat3_vec(D[q], dv_ik * tau[q] - dp_ik)
     return D, c
 
 
@@ -119,17 +120,6 @@ def sample_poses(R, p, v, offsets):
     """World-from-sensor poses (k, 3, 3), (k, 3) of the configurations, from the key (R, p, v)."""
     tau, D, c, w = offsets
     return R @ D, p + c @ R.T - tau[:, None] * v + w
-
-
-@numba.njit(cache=True)
-def _times(a, b):
-    """a b of two 3 × 3 matrices."""
-    out = np.zeros((3, 3))
-    for i in range(3):
-        for j in range(3):
-            for k in range(3):
-                out[i, j] += a[i, k] * b[k, j]
-    return out
 
 
 @numba.njit(cache=True)
@@ -146,7 +136,7 @@ def _moving_rows(R, p, v, tau, D, c, w, epm_position, epm_axis, epm_moment, kind
     Ri = np.empty((k, 3, 3))
     points = np.empty((k, 3))
     for i in range(k):
-        Ri[i] = _times(R, D[i])
+        Ri[i] = mat3(R, D[i])
         for a in range(3):
             points[i, a] = p[a] + R[a, 0] * c[i, 0] + R[a, 1] * c[i, 1] + R[a, 2] * c[i, 2] - tau[i] * v[a] + w[i, a]
     field_world, gradient_world, status = summed_field_gradient(points, epm_position, epm_axis, epm_moment,
@@ -155,25 +145,31 @@ def _moving_rows(R, p, v, tau, D, c, w, epm_position, epm_axis, epm_moment, kind
     for i in range(k):
         Ri_T = Ri[i].T.copy()
         D_T = D[i].T.copy()
-        sensor = Ri_T @ field_world[i]
-        J_v = _times(_times(Ri_T, gradient_world[i]), Ri[i])  # d/d(translation along the sample's axes)
-        J_vD = _times(J_v, D_T)
-        J_pose[i, :, :3] = _times(_hat(sensor), D_T) - _times(J_vD, _hat(c[i]))
+        sensor = mat3_vec(Ri_T, field_world[i])
+        J_v = mat3(mat3(Ri_T, gradient_world[i]), Ri[i])  # d/d(translation along the sample's axes)
+        J_vD = mat3(J_v, D_T)
+        J_pose[i, :, :3] = mat3(_hat(sensor), D_T) - mat3(J_vD, _hat(c[i]))
         J_pose[i, :, 3:] = J_vD
-        J_velocity[i] = -tau[i] * _times(J_v, Ri_T)
+        J_velocity[i] = -tau[i] * mat3(J_v, Ri_T)
         field[i] = sensor
     return field, J_pose, J_velocity, status
 
 
-def compile_moving_rows(field_model, epm_position, epm_axis, epm_moment):
-    """Run ``moving_block_factor``'s compiled kernel once on one configuration (epm_position,
-    epm_axis (1, m, 3) world, away from the origin), so that numba compiles it before any data
-    arrive; nothing for a field model it does not compile."""
-    spec = kernel_spec(field_model)
-    if spec is not None:
-        _moving_rows(np.eye(3), np.zeros(3), np.zeros(3), np.zeros(1), np.eye(3)[None], np.zeros((1, 3)),
-                     np.zeros((1, 3)), np.asarray(epm_position, dtype=float), np.asarray(epm_axis, dtype=float),
-                     np.asarray(epm_moment, dtype=float), *spec)
+def compile_kernels(field_model, epm_position, epm_axis, epm_moment, gravity_world):
+    """Linearize a moving-block factor once on a two-sample block (epm_position, epm_axis (m, 3)
+    world, away from the origin), with and without IMU offsets, so that numba compiles the kernels
+    for the argument types a smoother passes, before any data arrive."""
+    block = Block(t=0.02, mag=np.zeros((2, 3)), epm_position=np.tile(epm_position, (2, 1, 1)),
+                  epm_axis=np.tile(epm_axis, (2, 1, 1)), up_sensor=None, accel_count=0, received=2,
+                  t_samples=np.array([0.0, 0.02]), accel=np.tile([0.0, 0.0, 9.81], (2, 1)), gyro=np.zeros((2, 3)),
+                  field_index=np.arange(2), imu_ok=True)
+    values = gtsam.Values()
+    values.insert(0, gtsam.Pose3())
+    values.insert(1, np.zeros(3))
+    for with_imu in (False, True):
+        offsets = in_block_offsets(block, gravity_world, with_imu=with_imu)
+        moving_block_factor(0, 1, block, offsets, np.asarray(epm_moment, dtype=float),
+                            gtsam.noiseModel.Unit.Create(6), field_model).linearize(values)
 
 
 def moving_block_factor(pose_key, velocity_key, block, offsets, epm_moment, noise, field_model):
@@ -182,7 +178,7 @@ def moving_block_factor(pose_key, velocity_key, block, offsets, epm_moment, nois
     measured = np.array(block.mag, dtype=float)
     epm_position, epm_axis = np.array(block.epm_position, dtype=float), np.array(block.epm_axis, dtype=float)
     epm_moment = np.array(epm_moment, dtype=float)
-    tau, D, c, w = (np.array(o, dtype=float) for o in offsets)
+    tau, D, c, w = (np.array(o, dtype=float, order="C") for o in offsets)
     D_T = np.swapaxes(D, -1, -2)
     rows = 3 * len(measured)
     spec = kernel_spec(field_model)
@@ -190,8 +186,10 @@ def moving_block_factor(pose_key, velocity_key, block, offsets, epm_moment, nois
 
     def linearized(R, p, v):
         if spec is not None:
-            field, J_pose, J_velocity, status = _moving_rows(np.ascontiguousarray(R), p, v, tau, D, c, w, epm_position,
-                                                             epm_axis, epm_moment, *spec)
+            # fresh, writeable C-order copies: numba compiles a kernel anew for read-only or Fortran-order
+            # arrays (as GTSAM returns)
+            field, J_pose, J_velocity, status = _moving_rows(*(np.array(a, order="C") for a in (R, p, v)), tau, D, c,
+                                                             w, epm_position, epm_axis, epm_moment, *spec)
             raise_for_status(status)
         else:
             Ri, pi = sample_poses(R, p, v, (tau, D, c, w))

@@ -17,7 +17,7 @@ from dataclasses import dataclass, fields, replace
 import numpy as np
 
 from factors.models import gravity_direction
-from magfg.estimators.rig_sensitivity import rig_error_rows
+from magfg.estimators.rig_sensitivity import rig_error_information
 
 
 @dataclass(frozen=True)
@@ -115,11 +115,10 @@ def rig_error_terms(noise, rotation, position, block, epm_moment, up_world):
     H, G = np.zeros((6, 6)), np.zeros((6, count))
     rotation, position = np.asarray(rotation, dtype=float), np.asarray(position, dtype=float)
     if block.n_configurations:
-        J_pose, J_errors = rig_error_rows(rotation, position, block.epm_position, block.epm_axis, epm_moment)
-        weight = 1.0 / noise.field_sigmas(block.mag)
-        A = (J_pose * weight[..., None]).reshape(-1, 6)
-        H += A.T @ A
-        G[:, :-3] += A.T @ (J_errors * weight[..., None]).reshape(-1, count - 3)
+        field_information, field_cross = rig_error_information(rotation, position, block.epm_position, block.epm_axis,
+                                                               epm_moment, 1.0 / noise.field_sigmas(block.mag))
+        H += field_information
+        G[:, :-3] += field_cross
     if block.accel_count:
         up, J_up = gravity_direction(rotation, up_world)
         w = np.sqrt(block.accel_count) / noise.gravity

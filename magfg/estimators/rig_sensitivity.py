@@ -19,7 +19,7 @@ cost about 1 ms in every smoother update, mostly in the overhead of small-array 
 import numba
 import numpy as np
 
-from factors.compiled_rows import dipole_kernel
+from factors.compiled_rows import dipole_kernel, mat3, mat3_vec
 from factors.dipole import MU0_OVER_4PI
 
 
@@ -28,7 +28,7 @@ def _perpendiculars(axis):
     """Two unit vectors perpendicular to the unit ``axis`` and to each other."""
     helper = np.array([1.0, 0.0, 0.0]) if abs(axis[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
     first = np.cross(axis, helper)
-    first /= np.sqrt(first @ first)
+    first /= np.sqrt(first[0] * first[0] + first[1] * first[1] + first[2] * first[2])
     return first, np.cross(axis, first)
 
 
@@ -48,12 +48,12 @@ def _rows(R, p, epm_position, epm_axis, scaled_moment):
             total += field
             total_gradient += gradient
             column = 6 * j
-            J_errors[i, :, column:column + 3] = -(R_T @ gradient)
-            J_errors[i, :, column + 3] = R_T @ field
+            J_errors[i, :, column:column + 3] = -mat3(R_T, gradient)
+            J_errors[i, :, column + 3] = mat3_vec(R_T, field)
             first, second = _perpendiculars(axis)
-            J_errors[i, :, column + 4] = R_T @ dipole_kernel(r, scaled_moment[j] * first)[0]
-            J_errors[i, :, column + 5] = R_T @ dipole_kernel(r, scaled_moment[j] * second)[0]
-        sensor = R_T @ total
+            J_errors[i, :, column + 4] = mat3_vec(R_T, dipole_kernel(r, scaled_moment[j] * first)[0])
+            J_errors[i, :, column + 5] = mat3_vec(R_T, dipole_kernel(r, scaled_moment[j] * second)[0])
+        sensor = mat3_vec(R_T, total)
         hall = 6 * m
         for c in range(3):
             J_errors[i, c, hall + 3 * c] = sensor[c]  # gain
@@ -66,8 +66,35 @@ def _rows(R, p, epm_position, epm_axis, scaled_moment):
         J_pose[i, 0, 1], J_pose[i, 0, 2] = -sensor[2], sensor[1]
         J_pose[i, 1, 0], J_pose[i, 1, 2] = sensor[2], -sensor[0]
         J_pose[i, 2, 0], J_pose[i, 2, 1] = -sensor[1], sensor[0]
-        J_pose[i, :, 3:] = R_T @ total_gradient @ R
+        J_pose[i, :, 3:] = mat3(mat3(R_T, total_gradient), R)
     return J_pose, J_errors
+
+
+@numba.njit(cache=True)
+def _weighted_terms(R, p, epm_position, epm_axis, scaled_moment, weight):
+    """(Aᵀ A (6, 6), Aᵀ B (6, 6m + 9)) of the rows A = w J_pose, B = w J_errors (weight w (k, 3) per row)."""
+    J_pose, J_errors = _rows(R, p, epm_position, epm_axis, scaled_moment)
+    information, cross = np.zeros((6, 6)), np.zeros((6, J_errors.shape[2]))
+    for i in range(J_pose.shape[0]):
+        for r in range(3):
+            w2 = weight[i, r] * weight[i, r]
+            for a in range(6):
+                scaled = w2 * J_pose[i, r, a]
+                for b in range(6):
+                    information[a, b] += scaled * J_pose[i, r, b]
+                for b in range(J_errors.shape[2]):
+                    cross[a, b] += scaled * J_errors[i, r, b]
+    return information, cross
+
+
+def rig_error_information(rotation, position, epm_position, epm_axis, epm_moment, weight):
+    """(Jᵀ W J (6, 6), Jᵀ W J_θ (6, 6m + 9)) of k configurations at one pose, with J the pose Jacobian
+    and J_θ the rig-error derivatives of ``rig_error_rows`` and W = diag(weight²), weight (k, 3)
+    per row (1/σ, 1/T)."""
+    # fresh, writeable C-order copies: numba compiles a kernel anew for read-only or Fortran-order
+    # arrays (as GTSAM returns)
+    return _weighted_terms(*(np.array(a, dtype=float, order="C") for a in (rotation, position, epm_position, epm_axis)),
+                           MU0_OVER_4PI * np.array(epm_moment, dtype=float), np.array(weight, dtype=float, order="C"))
 
 
 def rig_error_rows(rotation, position, epm_position, epm_axis, epm_moment):

@@ -43,7 +43,7 @@ import numpy as np
 from magfg.estimators.blocks import BlockBuilder
 from magfg.estimators.imu import bias_prior_sigmas, preintegrate, preintegration_params
 from magfg.estimators.motion import (REST_PROCESS_NOISE_SCALE, REST_WINDOW, RestDetector, block_at_rest,
-                                     compile_moving_rows, constant_velocity_factor, imu_testable, in_block_offsets, moving_block_factor,
+                                     compile_kernels, constant_velocity_factor, imu_testable, in_block_offsets, moving_block_factor,
                                      resolve_motion_model)
 from factors.gtsam_factors import gravity_factor, noise_model
 from magfg.core.estimate import Estimate
@@ -51,7 +51,7 @@ from magfg.estimators.graph_factors import block_factors
 from magfg.estimators.initializer import GlobalInitializer
 from magfg.estimators.noise import graph_noise, rig_error_covariance, rig_error_terms
 from magfg.estimators.outliers import SampleScreen
-from magfg.estimators.rig_sensitivity import rig_error_rows
+from magfg.estimators.rig_sensitivity import rig_error_information
 from magfg.estimators.quality import BLOCK_GATE, MAX_REDUCED_CHI2, QualityGate, assess_estimate, inflated
 from magfg.estimators.self_calibration import CalibrationChain, calibrated_block_factors, require_params
 from magfg.core.sample import SampleAccount
@@ -423,9 +423,9 @@ def _compile_kernels(rig, epm_moment):
     m = len(epm_moment)
     far = np.tile([[1.0, 0.0, 0.0]], (1, m, 1)) * (1.0 + np.arange(m))[None, :, None]  # m away from any sensor
     axis = np.tile([[0.0, 0.0, 1.0]], (1, m, 1))
-    rig_error_rows(np.eye(3), np.zeros(3), far, axis, epm_moment)
+    rig_error_information(np.eye(3), np.zeros(3), far, axis, epm_moment, np.ones((1, 3)))
     rig.field_model(np.zeros((1, 3)), far, axis, epm_moment)
-    compile_moving_rows(rig.field_model, far, axis, epm_moment)
+    compile_kernels(rig.field_model, far[0], axis[0], epm_moment, rig.gravity_world)
 
 
 def _information(covariance):
