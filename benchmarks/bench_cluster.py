@@ -2,14 +2,14 @@
 2 workers) and the full-size observer10k scaling in poses per second per core.
 
 1. ``magfg study sweep --study observer --quick --grid m=1,2,3,4 n=1,5,10,20 errors=none,realistic``
-   with ``smoother_poses=0`` (the suite's sweep: the paper's EKF only) and, with --smoother, also
-   with --quick's 2 smoother poses per point, through a 2-worker cluster, no cache.
+   (the suite's sweep: the paper's EKF and --quick's 2 smoother poses per point) through a 2-worker
+   cluster, no cache; with --ekf-only also with ``smoother_poses=0``.
 2. observer10k at full size (chunks of 1000 poses, 500 iterations, no diagnostics) on clusters of
    1 and 2 single-threaded workers: poses per second, per core, and the wall time per 10,000 poses
    per core (what docs/cluster.md quotes).
 The clusters are started before the clock starts (worker start-up is not counted); the first
 chunks on a new worker pay its imports and numba cache loads, as a real cluster's do.
-Run: python benchmarks/bench_cluster.py [--poses 2000] [--workers 1 2] [--smoother] [--out DIR]
+Run: python benchmarks/bench_cluster.py [--poses 2000] [--workers 1 2] [--ekf-only] [--out DIR]
 """
 
 import argparse
@@ -56,19 +56,19 @@ def main_benchmark():
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--poses", type=int, default=2000, help="observer10k poses per run (chunks of 1000)")
     parser.add_argument("--workers", type=int, nargs="+", default=[1, 2], help="cluster sizes for the scaling")
-    parser.add_argument("--smoother", action="store_true", help="also time the sweep with --quick's smoother poses")
+    parser.add_argument("--ekf-only", action="store_true", help="also time the sweep without the smoother poses")
     parser.add_argument("--out", type=Path, default=None, help="keep the outputs here (default: a temporary folder)")
     args = parser.parse_args()
     with tempfile.TemporaryDirectory() as scratch:
         out = args.out or Path(scratch)
         print(f"{os.cpu_count()} cores; load average {os.getloadavg()[0]:.1f} at the start")
         with local_cluster(2) as cluster:
-            seconds = sweep_seconds(cluster.scheduler_address, out / "sweep", smoother_poses=0)
-            print(f"sweep 4 x 4 x 2 quick observer studies (EKF only), 2 workers: {seconds:.1f} s "
+            seconds = sweep_seconds(cluster.scheduler_address, out / "sweep", smoother_poses=None)
+            print(f"sweep 4 x 4 x 2 quick observer studies (EKF and 2 smoother poses each), 2 workers: {seconds:.1f} s "
                   f"(target <= {SWEEP_TARGET:.0f} s): {'OK' if seconds <= SWEEP_TARGET else 'OVER'}")
-            if args.smoother:
-                seconds = sweep_seconds(cluster.scheduler_address, out / "sweep_smoother", smoother_poses=None)
-                print(f"sweep 4 x 4 x 2 quick observer studies with 2 smoother poses each, 2 workers: {seconds:.1f} s")
+            if args.ekf_only:
+                seconds = sweep_seconds(cluster.scheduler_address, out / "sweep_ekf", smoother_poses=0)
+                print(f"sweep 4 x 4 x 2 quick observer studies, EKF only, 2 workers: {seconds:.1f} s")
         rates = {}
         for workers in args.workers:
             with local_cluster(workers) as cluster:

@@ -60,21 +60,24 @@ def test_conditioning_on_dask_is_identical_to_loky(cluster, tmp_path):
 
 
 def test_the_sweep_fans_a_4x4x2_grid_out_over_the_cluster(cluster, rig, tmp_path):
-    grid = ["m=1,2,3,4", "n=1,5,10,20", "errors=none,realistic", "smoother_poses=0"]
+    """The quick observer study (the paper's EKF and the smoother's 2 poses) at 32 grid points;
+    its wall time is bench_cluster.py's figure, not this test's."""
+    grid = ["m=1,2,3,4", "n=1,5,10,20", "errors=none,realistic"]
     assert main(["study", "sweep", "--study", "observer", *QUICK, *on_dask(cluster), "--grid", *grid,
                  "--out", str(tmp_path)]) == 0
     with open(tmp_path / "sweep.csv") as file:
         rows = list(csv.DictReader(file))
     cells = {(r["m"], r["n"], r["errors"]) for r in rows}
-    assert len(rows) == 32 and len(cells) == 32 and {r["estimator"] for r in rows} == {"ekf"}
+    assert len(rows) == 64 and len(cells) == 32 and {r["estimator"] for r in rows} == {"ekf", "smoother"}
     markdown = (tmp_path / "sweep.md").read_text()
-    assert markdown.count("\n| ") == 33 and (tmp_path / "sweep.png").stat().st_size > 10_000
+    assert markdown.count("\n| ") == 65 and (tmp_path / "sweep.png").stat().st_size > 10_000
     # The oracle: one grid point run on its own, in this process.
-    params = dataclasses.replace(observer.QUICK, m_values=(3,), n_values=(10,), errors="realistic", smoother_poses=0)
+    params = dataclasses.replace(observer.QUICK, m_values=(3,), n_values=(10,), errors="realistic")
     alone = observer.run(params, tmp_path / "alone", Execution(jobs=1, backend="sequential", progress=False), rig)
-    row = next(r for r in rows if (r["m"], r["n"], r["errors"]) == ("3", "10", "realistic"))
-    assert float(row["converged_fraction"]) == alone["ekf"]["converged_fraction"]["m=3"]["n=10"]
-    assert float(row["median_final_position_error"]) == alone["ekf"]["median_final_position_error"]["m=3"]["n=10"]
+    for estimator in ("ekf", "smoother"):
+        row = next(r for r in rows if (r["m"], r["n"], r["errors"], r["estimator"]) == ("3", "10", "realistic", estimator))
+        for metric in ("converged_fraction", "median_final_position_error"):
+            assert float(row[metric]) == pytest.approx(alone[estimator][metric]["m=3"]["n=10"], rel=0, nan_ok=True)
     assert summary(tmp_path / row["folder"]) == summary(tmp_path / "alone")
 
 
