@@ -61,34 +61,34 @@ def find_epm_steps(t, epm_position, epm_axis, rig):
     d_position, d_axis = np.diff(position[index], axis=0), np.diff(axis[index], axis=0)  # (K-1, m, 3)
     moved, turned = np.linalg.norm(d_position, axis=2), np.linalg.norm(d_axis, axis=2)  # (K-1, m)
     jumps = np.flatnonzero(np.any((moved > position_limit[:, None]) | (turned > axis_limit[:, None]), axis=1))
-    paired = set()
-    for a in jumps:
-        if a in paired:
+    paired = np.zeros(len(dt), dtype=bool)  # per interval: its jump already belongs to an undone step
+    landing = t[index][jumps + 1]  # time of the first sample after each jump
+    for order, a in enumerate(jumps):
+        if paired[a]:
             continue
-        undone = _undoing_step(a, jumps, paired, t[index], d_position, d_axis, position_limit, axis_limit)
+        later = jumps[order + 1:np.searchsorted(landing, landing[order] + REVERT_HORIZON, side="right")]
+        undone = _undoing_step(a, later[~paired[later]], d_position, d_axis, position_limit, axis_limit)
         if undone is None:
             arm = int(np.argmax(np.maximum(moved[a] / position_limit[a], turned[a] / axis_limit[a])))
             steps.lasting.append(LastingStep(float(t[index[a + 1]]), arm, float(moved[a, arm]),
                                              float(2.0 * np.arcsin(min(turned[a, arm] / 2.0, 1.0)))))
             continue
         steps.reverted[index[a + 1]:index[undone + 1]] = True
-        paired.update((a, undone))
+        paired[[a, undone]] = True
     return steps
 
 
-def _undoing_step(a, jumps, paired, t, d_position, d_axis, position_limit, axis_limit):
-    """The first later unpaired jump within ``REVERT_HORIZON`` that cancels jump ``a``, or None."""
-    for b in jumps[jumps > a]:
-        if t[b + 1] - t[a + 1] > REVERT_HORIZON:
-            return None
-        if b in paired:
-            continue
-        residual_position = np.linalg.norm(d_position[a] + d_position[b], axis=1)
-        residual_axis = np.linalg.norm(d_axis[a] + d_axis[b], axis=1)
-        if np.all(residual_position <= position_limit[a] + position_limit[b]) and np.all(
-                residual_axis <= axis_limit[a] + axis_limit[b]):
-            return b
-    return None
+def _undoing_step(a, later, d_position, d_axis, position_limit, axis_limit):
+    """The first of the ``later`` jumps (interval indices, in time order) whose position and axis changes
+    cancel jump ``a``'s, or None."""
+    if not len(later):
+        return None
+    cancels = (np.all(np.linalg.norm(d_position[a] + d_position[later], axis=-1)
+                      <= (position_limit[a] + position_limit[later])[:, None], axis=1)
+               & np.all(np.linalg.norm(d_axis[a] + d_axis[later], axis=-1)
+                        <= (axis_limit[a] + axis_limit[later])[:, None], axis=1))
+    first = np.flatnonzero(cancels)
+    return int(later[first[0]]) if len(first) else None
 
 
 LASTING_STEP_CHI2 = 29.0  # χ²(3) beyond which a rotation or position change across a step is not the record's scatter (p ≈ 3e-6)
