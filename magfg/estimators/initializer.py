@@ -98,7 +98,10 @@ class InitializerSettings:
     # Real time: a real-time caller spends on the search at most this fraction of each block's
     # duration, at unit_seconds of compute per work unit (one core, benchmarks/bench_reinit.py).
     budget_fraction: float = 0.8
-    unit_seconds: float = 3e-6  # s (benchmarks/bench_reinit.py: 1.6-3.2 µs on a loaded 2-core machine)
+    # s of compute per work unit, an upper bound: benchmarks/bench_reinit.py measures 0.5-0.6 µs on average
+    # and 1.2 µs for the costliest kind of piece (quiet 2-core machine), so the costliest search block
+    # takes about 40 % of the block's duration there and stays within it on a machine twice as loaded
+    unit_seconds: float = 1.5e-6
 
 
 @dataclass
