@@ -45,7 +45,8 @@ def test_the_budgeted_search_gives_the_unbounded_answer(rig):
     blocks = blocks_of(rig, static(POSITION), 2)
     initializer = GlobalInitializer(rig, static(POSITION, 1.0).epm_moment)
     whole = initializer.solve(blocks)
-    search, budget, calls = initializer.search(blocks), initializer.block_budget(rig.block / rig.rate), 0
+    # a quarter of a block's budget, so that the attempt is cut into several pieces whatever the calibration
+    search, budget, calls = initializer.search(blocks), initializer.block_budget(rig.block / rig.rate) // 4, 0
     while (result := search.advance(budget)) is None:
         calls += 1
     assert whole.ok and result.ok and calls >= 1 and search.overruns == 0
