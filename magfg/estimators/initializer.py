@@ -98,10 +98,11 @@ class InitializerSettings:
     # Real time: a real-time caller spends on the search at most this fraction of each block's
     # duration, at unit_seconds of compute per work unit (one core, benchmarks/bench_reinit.py).
     budget_fraction: float = 0.8
-    # s of compute per work unit, an upper bound: benchmarks/bench_reinit.py measures 0.5-0.6 µs on average
-    # and 1.2 µs for the costliest kind of piece (quiet 2-core machine), so the costliest search block
-    # takes about 40 % of the block's duration there and stays within it on a machine twice as loaded
-    unit_seconds: float = 1.5e-6
+    # s of compute per work unit, an upper bound (benchmarks/bench_reinit.py: 0.5-0.6 µs on average and 1.2 µs
+    # for the costliest kind of piece on a quiet 2-core machine; 1.6-3.2 µs on a loaded one, before the
+    # kernels were compiled). Not lowered: with twice the budget the search also finds well-fitting "fixes"
+    # in data that no pose explains (a sign-flipped field), which the acceptance test alone does not refuse.
+    unit_seconds: float = 3e-6
 
 
 @dataclass
