@@ -21,8 +21,11 @@ from magfg.io.estimates import write_estimates_csv
 SEED = 0  # the benchmark's corpus
 ITEMS = 2 * len(KINDS)
 # Items of the full corpus that once failed, with the method that failed: an arm dropout right after
-# a moving sensor's fix (a traceback), EPM pose jumps under a still sensor (confidently wrong poses).
-REGRESSIONS = ((1402, "smoother"), (947, "batch"), (1139, "smoother"), (1283, "batch"), (1883, "batch"))
+# a moving sensor's fix (a traceback), EPM pose jumps under a still sensor or a turning one without a
+# gyro (confidently wrong poses), sign-flipped fields where a search with twice today's budget found
+# confidently wrong "fixes".
+REGRESSIONS = ((1402, "smoother"), (947, "batch"), (1139, "smoother"), (1283, "batch"), (1883, "batch"), (65, "smoother"),
+               (1025, "smoother"))
 TIMEOUT = 300.0  # s per run; a normal run takes about a second, so only a real hang reaches it
 
 
