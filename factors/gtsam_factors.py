@@ -52,15 +52,11 @@ class LastLinearization:
     def __init__(self):
         self.point, self.rows = None, None
 
-    def lookup(self, point):
-        """The rows stored for exactly this ``point``, or None."""
-        if self.point is not None and np.array_equal(point, self.point):
-            return self.rows
-        return None
-
-    def store(self, point, rows):
-        self.point, self.rows = point, rows
-        return rows
+    def at(self, point, compute):
+        """The rows at ``point``: the stored ones if it is exactly the last point, else ``compute()``'s, stored."""
+        if self.point is None or not np.array_equal(point, self.point):
+            self.point, self.rows = point, compute()
+        return self.rows
 
 
 def pose_point(pose):
@@ -88,23 +84,23 @@ def _frozen(*arrays):
     return tuple(np.array(a, dtype=float) for a in arrays)
 
 
-def _pose_arrays(values, key):
-    pose = values.atPose3(key)
-    return pose.rotation().matrix(), np.asarray(pose.translation())
-
-
 def field_factor(key, mag_sensor, epm_position, epm_axis, epm_moment, noise, field_model=summed_field_world):
     """Field of m EPMs in one configuration: mag_sensor (3,) T; epm_position (m, 3) m and
     epm_axis (m, 3), world; epm_moment (m,) A·m²."""
     measured = np.asarray(mag_sensor, dtype=float).copy()
     epm = _frozen(epm_position, epm_axis, epm_moment)
+    last = LastLinearization()
+
+    def linearized(R, p):
+        predicted, J = field_in_sensor(R, p, *epm, field_model)
+        return predicted - measured, J
 
     def error(this, values, H):
-        R, p = _pose_arrays(values, this.keys()[0])
-        predicted, J = field_in_sensor(R, p, *epm, field_model)
+        R, p, point = pose_point(values.atPose3(this.keys()[0]))
+        residual, J = last.at(point, lambda: linearized(R, p))
         if H is not None:
             _fill_jacobian(H, J, 3)
-        return predicted - measured
+        return residual
 
     return gtsam.CustomFactor(noise, [key], error)
 
@@ -113,13 +109,18 @@ def field_norm_factor(key, norm_measured, epm_position, epm_axis, epm_moment, no
     """|B| of one configuration, norm_measured in T; EPM arrays as in ``field_factor``."""
     measured = float(norm_measured)
     epm = _frozen(epm_position, epm_axis, epm_moment)
+    last = LastLinearization()
+
+    def linearized(R, p):
+        predicted, J = field_norm(R, p, *epm, field_model)
+        return np.array([predicted - measured]), J
 
     def error(this, values, H):
-        R, p = _pose_arrays(values, this.keys()[0])
-        predicted, J = field_norm(R, p, *epm, field_model)
+        R, p, point = pose_point(values.atPose3(this.keys()[0]))
+        residual, J = last.at(point, lambda: linearized(R, p))
         if H is not None:
             _fill_jacobian(H, J, 1)
-        return np.array([predicted - measured])
+        return residual
 
     return gtsam.CustomFactor(noise, [key], error)
 
@@ -150,7 +151,7 @@ def stacked_block_factor(key, mag_sensor, epm_position, epm_axis, epm_moment, no
 
     def error(this, values, H):
         R, p, point = pose_point(values.atPose3(this.keys()[0]))
-        residual, J = last.lookup(point) or last.store(point, linearized(R, p))
+        residual, J = last.at(point, lambda: linearized(R, p))
         if H is not None:
             _fill_jacobian(H, J, rows)
         return residual
@@ -181,7 +182,7 @@ def calibrated_block_factor(pose_key, offset_key, scale_key, mag_sensor, epm_pos
         if offset.shape != (3,) or scale.shape != (m,):
             raise ValueError(f"calibration values have shapes {offset.shape} and {scale.shape}, expected (3,) and ({m},)")
         point = np.concatenate([pose, offset, scale])
-        residual, jacobians = last.lookup(point) or last.store(point, linearized(R, p, offset, scale))
+        residual, jacobians = last.at(point, lambda: linearized(R, p, offset, scale))
         if H is not None:
             _fill_jacobian(H, jacobians[0], 3 * n)
             H[1] = offset_jacobian
@@ -205,7 +206,7 @@ def gravity_factor(key, up_measured_sensor, up_world, noise):
 
     def error(this, values, H):
         R, _, point = pose_point(values.atPose3(this.keys()[0]))
-        residual, J = last.lookup(point) or last.store(point, _up_rows(R, up_world, measured))
+        residual, J = last.at(point, lambda: _up_rows(R, up_world, measured))
         if H is not None:
             _fill_jacobian(H, J, 3)
         return residual

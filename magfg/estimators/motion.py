@@ -205,7 +205,7 @@ def moving_block_factor(pose_key, velocity_key, block, offsets, epm_moment, nois
         R, p, pose = pose_point(values.atPose3(keys[0]))
         v = np.asarray(values.atVector(keys[1]), dtype=float)
         point = np.concatenate([pose, v])
-        residual, J_pose, J_velocity = last.lookup(point) or last.store(point, linearized(R, p, v))
+        residual, J_pose, J_velocity = last.at(point, lambda: linearized(R, p, v))
         if H is not None:
             _fill_jacobian(H, J_pose, rows)
             _fill_jacobian(H, J_velocity, rows, 3, index=1)
@@ -239,7 +239,7 @@ def constant_velocity_factor(previous_pose, previous_velocity, pose, dt, sigmas)
         Rb, pb, b = pose_point(values.atPose3(keys[1]))
         v = np.asarray(values.atVector(keys[2]), dtype=float)
         point = np.concatenate([a, b, v])
-        residual, first, second = last.lookup(point) or last.store(point, linearized(Ra, pa, Rb, pb, v))
+        residual, first, second = last.at(point, lambda: linearized(Ra, pa, Rb, pb, v))
         if H is not None:
             H[0], H[1], H[2] = first, second, velocity_jacobian
         return residual
