@@ -24,6 +24,14 @@ DIPOLE, CYLINDER = 0, 1
 _OK, _SINGULAR, _ZERO_AXIS, _NON_FINITE = 0, 1, 2, 3
 
 
+def warm_up_configuration(n_epms):
+    """(epm_position, epm_axis) (1, m, 3), world: EPM j at j + 1 m along x, axes along z, metres from
+    any sensor near the origin; the configuration on which estimators run their kernels once when
+    built, so that numba compiles them then and not in a live session's first block."""
+    epm_position = np.tile([[1.0, 0.0, 0.0]], (1, n_epms, 1)) * (1.0 + np.arange(n_epms))[None, :, None]
+    return epm_position, np.tile([[0.0, 0.0, 1.0]], (1, n_epms, 1))
+
+
 def kernel_spec(field_model):
     """(kind, radius m, length m) of a field model this module computes, else None."""
     if field_model is summed_field_world:

@@ -19,6 +19,7 @@ import math
 import numba
 import numpy as np
 
+from factors.compiled_rows import warm_up_configuration
 from magfg.core.estimate import POOR_FIT, Estimate
 from magfg.core.sample import SampleAccount
 from magfg.estimators.outliers import SampleScreen
@@ -321,9 +322,7 @@ def _compile_kernel(rig, epm_moment):
     """One update of a throwaway filter on a dummy one-sample block, so that the numba kernel's
     compilation (seconds, on the first run after an install; cached on disk after it) happens when
     an online filter is built and not in the first block of a live session."""
-    m = len(epm_moment)
-    far = np.tile([[1.0, 0.0, 0.0]], (1, m, 1)) * (1.0 + np.arange(m))[None, :, None]  # m away from the sensor
-    axis = np.tile([[0.0, 0.0, 1.0]], (1, m, 1))
+    far, axis = warm_up_configuration(len(epm_moment))
     BatchedEKF(rig, 1, epm_moment).update(np.array([[[0.0, 0.0, 9.81]]]), np.full((1, 1, 3), 1e-6), far, axis)
 
 

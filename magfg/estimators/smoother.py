@@ -45,6 +45,7 @@ from magfg.estimators.imu import bias_prior_sigmas, preintegrate, preintegration
 from magfg.estimators.motion import (REST_PROCESS_NOISE_SCALE, REST_WINDOW, RestDetector, block_at_rest,
                                      compile_kernels, constant_velocity_factor, imu_testable, in_block_offsets, moving_block_factor,
                                      resolve_motion_model)
+from factors.compiled_rows import warm_up_configuration
 from factors.gtsam_factors import gravity_factor, noise_model
 from magfg.core.estimate import Estimate
 from magfg.estimators.graph_factors import block_factors
@@ -420,9 +421,7 @@ def _compile_kernels(rig, epm_moment):
     """Run the numba kernels of a block update once on a dummy configuration, so that their compilation
     (seconds, on the first run after an install; cached on disk after it) happens here and not in the
     first block of a live session."""
-    m = len(epm_moment)
-    far = np.tile([[1.0, 0.0, 0.0]], (1, m, 1)) * (1.0 + np.arange(m))[None, :, None]  # m away from any sensor
-    axis = np.tile([[0.0, 0.0, 1.0]], (1, m, 1))
+    far, axis = warm_up_configuration(len(epm_moment))
     rig_error_information(np.eye(3), np.zeros(3), far, axis, epm_moment, np.ones((1, 3)))
     rig.field_model(np.zeros((1, 3)), far, axis, epm_moment)
     compile_kernels(rig.field_model, far[0], axis[0], epm_moment, rig.gravity_world)
