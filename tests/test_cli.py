@@ -53,7 +53,10 @@ def test_shipped_sample_recordings_load_and_localize(name, capsys):
     assert main(["localize", str(path), "--quiet"]) == 0
     out = capsys.readouterr().out
     error_mm = float(out.split("final position error")[1].split("mm")[0])
-    assert error_mm < (0.5 if "static" in name else 6.0)
+    # The rig file assumes the realistic error budget and the smoother estimates those errors
+    # (magfg.estimators.rig_state): on the error-free static sample it ends within their σ
+    # (0.3-0.4 mm per axis), on the drifting realistic one within the rig-fidelity targets.
+    assert error_mm < (1.0 if "static" in name else 2.0)
 
 
 def test_bad_input_is_a_clear_error_not_a_traceback(tmp_path, capsys):

@@ -96,8 +96,12 @@ def test_per_epm_fields_are_each_magnet_alone(scene, rig):
 
 
 def run_smoother(recording, rig, self_calibrate, states_at=()):
-    """Position errors (m) of the estimates after t = 4 s, and the calibration state at each time in ``states_at``."""
-    localizer = FixedLagLocalizer(rig, recording.epm_moment, settings=SmootherSettings(self_calibrate=self_calibrate))
+    """Position errors (m) of the estimates after t = 4 s, and the calibration state at each time in ``states_at``.
+
+    Both run without the fixed rig errors as a key (``estimate_rig_errors``), which a self-calibrating
+    graph does not have: what is compared is the calibration keys alone."""
+    settings = SmootherSettings(self_calibrate=self_calibrate, estimate_rig_errors=False)
+    localizer = FixedLagLocalizer(rig, recording.epm_moment, settings=settings)
     errors, states, pending = [], {}, list(states_at)
     for i, sample in enumerate(recording.samples()):
         estimate = localizer.push(sample)

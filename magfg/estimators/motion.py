@@ -172,9 +172,12 @@ def compile_kernels(field_model, epm_position, epm_axis, epm_moment, gravity_wor
                             gtsam.noiseModel.Unit.Create(6), field_model).linearize(values)
 
 
-def moving_block_factor(pose_key, velocity_key, block, offsets, epm_moment, noise, field_model):
+def moving_block_factor(pose_key, velocity_key, block, offsets, epm_moment, noise, field_model, rig_errors=None):
     """The block's field rows (3k) with configuration i at its own pose (``sample_poses``), on the
-    keys (Pose3, Vector3 velocity m/s world). Field models of ``factors.compiled_rows`` run compiled."""
+    keys (Pose3, Vector3 velocity m/s world). Field models of ``factors.compiled_rows`` run compiled.
+
+    rig_errors: None, or (key, J_θ (3k, P)) of the graph's rig-error key (``magfg.estimators.rig_state``):
+    the rows then predict field + J_θ θ, linear in θ (P,)."""
     measured = np.array(block.mag, dtype=float)
     epm_position, epm_axis = np.array(block.epm_position, dtype=float), np.array(block.epm_axis, dtype=float)
     epm_moment = np.array(epm_moment, dtype=float)
@@ -206,12 +209,22 @@ def moving_block_factor(pose_key, velocity_key, block, offsets, epm_moment, nois
         v = np.asarray(values.atVector(keys[1]), dtype=float)
         point = np.concatenate([pose, v])
         residual, J_pose, J_velocity = last.at(point, lambda: linearized(R, p, v))
+        if rig_errors is not None:
+            residual = residual + J_rig @ values.atVector(keys[2])
         if H is not None:
             _fill_jacobian(H, J_pose, rows)
             _fill_jacobian(H, J_velocity, rows, 3, index=1)
+            if rig_errors is not None:
+                _fill_jacobian(H, J_rig, rows, J_rig.shape[1], index=2)
         return residual
 
-    return gtsam.CustomFactor(noise, [pose_key, velocity_key], error)
+    if rig_errors is None:
+        return gtsam.CustomFactor(noise, [pose_key, velocity_key], error)
+    rig_key, J_rig = rig_errors
+    J_rig = np.array(J_rig, dtype=float)
+    if J_rig.shape[0] != rows:
+        raise ValueError(f"rig-error rows have shape {J_rig.shape}, expected ({rows}, P)")
+    return gtsam.CustomFactor(noise, [pose_key, velocity_key, rig_key], error)
 
 
 def constant_velocity_factor(previous_pose, previous_velocity, pose, dt, sigmas):

@@ -26,7 +26,14 @@ good pose first.
 
 Every estimate is judged before it is returned (``magfg.estimators.quality``): its own
 block's χ² at the estimate, and the marginal information (inverse covariance) of the key, whose
-covariance includes the bias the rig's unknown errors cause over the lag (``rig_error_covariance``).
+covariance includes what the rig's unknown errors leave uncertain: with a motion model, a graph
+estimates them as one key (``magfg.estimators.rig_state``, ``estimate_rig_errors``); the random
+walk adds the bias they cause over the lag (``rig_error_covariance``).
+
+A young graph starts from the search's pose, which may be degrees off. One Gauss–Newton step per
+block then left it converging over seconds while its marginal already claimed millimetres, so
+while a graph holds at most ``young_blocks`` blocks each update is followed by ``young_iterations``
+updates without new data.
 A key whose own block kept no field reading (all saturated or rejected as outliers) is
 carried by the motion prior alone: ``no_data`` or ``outlier_rejected``, never ``ok``.
 
@@ -52,7 +59,9 @@ from magfg.estimators.graph_factors import block_factors
 from magfg.estimators.initializer import GlobalInitializer
 from magfg.estimators.noise import graph_noise, rig_error_covariance, rig_error_terms
 from magfg.estimators.outliers import SampleScreen
-from magfg.estimators.rig_sensitivity import rig_error_information
+from magfg.estimators.rig_sensitivity import rig_error_information, rig_error_rows
+from magfg.estimators.rig_state import KEY_CHARACTER as RIG_KEY_CHARACTER
+from magfg.estimators.rig_state import RELINEARIZE_NEVER, RigErrorKey
 from magfg.estimators.quality import BLOCK_GATE, MAX_REDUCED_CHI2, QualityGate, assess_estimate, inflated
 from magfg.estimators.self_calibration import CalibrationChain, calibrated_block_factors, require_params
 from magfg.core.sample import SampleAccount
@@ -82,6 +91,9 @@ class SmootherSettings:
     start_velocity_sigma: float = 0.05  # m/s: prior on the first velocity key of a graph (the robot's max speed)
     rest_velocity_sigma: float = 1e-4  # m/s: the zero-velocity prior of a block at rest
     rest_process_noise_scale: float = REST_PROCESS_NOISE_SCALE  # × the random walk's variance between two keys at rest
+    estimate_rig_errors: bool = True  # with a motion model, not self-calibrating: the rig's fixed errors as a key (rig_state)
+    young_blocks: int = 10  # a graph of at most this many blocks is iterated at each update ...
+    young_iterations: int = 5  # ... this many extra times (module docstring)
 
 
 def motion_noise(noise, dt, scale=1.0):
@@ -135,6 +147,7 @@ class FixedLagLocalizer:
 
     def _reset_graph(self):
         self._calibration = self._new_calibration_chain()
+        self._rig_key = None  # the graph's RigErrorKey, made by its first block that uses it
         params = gtsam.ISAM2Params()
         params.setRelinearizeThreshold(self._relinearize_thresholds())
         self._smoother = gtsam.IncrementalFixedLagSmoother(self.settings.lag, params)
@@ -173,6 +186,9 @@ class FixedLagLocalizer:
         for kind, dimension in {"b": 6, "o": 3, "s": len(self.epm_moment)}.items():
             thresholds.insert((kind, np.full(dimension, threshold)))
         thresholds.insert(("v", np.full(3, threshold / span)))
+        rig_key = RigErrorKey.for_budget(self.noise.rig_errors, len(self.epm_moment), 0)
+        if rig_key is not None:
+            thresholds.insert((RIG_KEY_CHARACTER, np.full(len(rig_key.columns), RELINEARIZE_NEVER)))
         return thresholds
 
     def _new_calibration_chain(self):
@@ -191,6 +207,13 @@ class FixedLagLocalizer:
         if self._calibration is None or self._calibration.keys is None:
             return None
         return self._calibration.state(self._smoother)
+
+    def rig_error_state(self):
+        """{name: (estimate, σ)} of the rig errors the current graph estimates (``magfg.estimators.rig_state``),
+        or None when it estimates none."""
+        if self._rig_key is None or not self._rig_key.in_graph:
+            return None
+        return self._rig_key.state(self._smoother)
 
     def push(self, sample):
         self._builder.add(sample)
@@ -265,6 +288,7 @@ class FixedLagLocalizer:
         for block in blocks:
             initial_pose = self._add_block(block, graph, values, stamps, initial_pose)
         self._smoother.update(graph, values, stamps)
+        self._converge_young_graph()
         self._last_pose = self._smoother.calculateEstimatePose3(self._last_key)
         if self.motion_model != "random_walk":
             self._last_velocity = np.asarray(self._smoother.calculateEstimateVector(self._velocity_key(self._last_key)))
@@ -276,10 +300,12 @@ class FixedLagLocalizer:
         covariance = inflated(np.asarray(self._smoother.marginalCovariance(self._last_key)),
                               self._newest_chi2, self._newest_rows)
         rotation, position = self._last_pose.rotation().matrix(), np.asarray(self._last_pose.translation())
-        self._recent = [(t, terms) for t, terms in self._recent if t > self._last_t - self.settings.lag]
-        self._recent += [(b.t, rig_error_terms(self.noise, rotation, position, b, self.epm_moment, self.rig.up_world))
-                         for b in blocks]
-        covariance = covariance + rig_error_covariance(self.noise, *map(sum, zip(*(terms for _, terms in self._recent))))
+        if self._rig_key is None:  # the rig errors are no key of this graph: add the bias they cause
+            self._recent = [(t, terms) for t, terms in self._recent if t > self._last_t - self.settings.lag]
+            self._recent += [(b.t, rig_error_terms(self.noise, rotation, position, b, self.epm_moment, self.rig.up_world))
+                             for b in blocks]
+            covariance = covariance + rig_error_covariance(self.noise,
+                                                           *map(sum, zip(*(terms for _, terms in self._recent))))
         newest = blocks[-1]
         quality, reason = assess_estimate(self._newest_chi2, self._newest_rows, _information(covariance),
                                           newest.n_configurations, newest.dropped, self.settings.gate)
@@ -316,7 +342,7 @@ class FixedLagLocalizer:
                 offsets = in_block_offsets(block, self.rig.gravity_world, self._bias, with_imu=imu_link)
                 sigmas = noise_model(self.noise.field_sigmas(block.mag).ravel(), self.settings.robust)
                 factors.append(moving_block_factor(key, velocity_key, block, offsets, self.epm_moment, sigmas,
-                                                   self.rig.field_model))
+                                                   self.rig.field_model, self._rig_errors(block, index, initial_pose)))
             # the accelerometer as gravity: without IMU factors, or on a graph's first key unless it is
             # seen moving (no IMU factor holds its readings yet; the initializer assumed rest too)
             if block.accel_count and (not imu_link or (previous is None and self.at_rest is not False)):
@@ -376,10 +402,31 @@ class FixedLagLocalizer:
             graph.add(gtsam.BetweenFactorPose3(previous, key, gtsam.Pose3(), motion_noise(self.noise, dt, scale)))
         values.insert(key, initial_pose)
         stamps[key] = block.t
+        if self._rig_key is not None:
+            self._rig_key.add(graph, values, stamps, block.t)
         self._last_key, self._last_t = key, block.t
         self._last_velocity = velocity
         self._last_reading = (block.t_samples[-1], block.gyro[-1], block.accel[-1]) if block.imu_ok else None
         return initial_pose
+
+    def _rig_errors(self, block, index, pose):
+        """(key, J_θ) of the graph's rig-error key for a moving block's factor near ``pose``, or None
+        when this smoother does not estimate them; makes the key on first use."""
+        if not self.settings.estimate_rig_errors:
+            return None
+        if self._rig_key is None:
+            self._rig_key = RigErrorKey.for_budget(self.noise.rig_errors, len(self.epm_moment), index)
+            if self._rig_key is None:
+                return None
+        return self._rig_key.key, self._rig_key.rows(pose, block, self.epm_moment)
+
+    def _converge_young_graph(self):
+        """Iterate the update of a young graph (module docstring): iSAM2 relinearizes what moved beyond
+        its threshold and solves again. (Stopping once the newest pose settled measured worse: the
+        velocity and bias keys settle later.)"""
+        if self._keys_in_graph <= self.settings.young_blocks:
+            for _ in range(self.settings.young_iterations):
+                self._smoother.update(gtsam.NonlinearFactorGraph(), gtsam.Values(), {})
 
     def _seen_moving(self, block):
         """Whether the block's own IMU readings say the sensor moved (how the search models its window)."""
@@ -413,6 +460,8 @@ class FixedLagLocalizer:
         if self._calibration is not None:
             for key, value in zip(self._calibration.keys, self._calibration.guess):
                 values.insert(key, value)
+        if self._rig_key is not None and self._rig_key.in_graph:
+            values.insert(self._rig_key.key, self._smoother.calculateEstimateVector(self._rig_key.key))
         rows = sum(f.dim() for f in self._newest_factors)
         return 2.0 * sum(f.error(values) for f in self._newest_factors), rows
 
@@ -423,6 +472,7 @@ def _compile_kernels(rig, epm_moment):
     first block of a live session."""
     far, axis = warm_up_configuration(len(epm_moment))
     rig_error_information(np.eye(3), np.zeros(3), far, axis, epm_moment, np.ones((1, 3)))
+    rig_error_rows(np.eye(3), np.zeros(3), far, axis, epm_moment)
     rig.field_model(np.zeros((1, 3)), far, axis, epm_moment)
     compile_kernels(rig.field_model, far[0], axis[0], epm_moment, rig.gravity_world)
 
