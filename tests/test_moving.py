@@ -193,3 +193,18 @@ def test_the_rest_clock_counts_a_static_sensor_and_not_a_turning_one(rig):
         counted[name] = sum(clock.push(s) for s in recording.samples())
     assert counted["static"] >= 3.6 - 1e-9  # the windows of 0.4 s, one false alarm allowed (1 in 500 expected)
     assert counted["turning"] == 0.0
+
+
+def test_a_slow_turn_the_rest_test_calls_rest_does_not_become_gyro_bias(rig):
+    """0.2 mm/s and 0.4 °/s: before the gyro bias is known the rest test cannot see the turn. When a
+    block at rest held the orientation as well as the position, the bias key took up the turn, the
+    rest test then kept calling the sensor still, the heading drifted by 2.5-3.5° and the track by up
+    to 14 mm (median 6.6 mm on this recording). Holding only the position, the smoother keeps the
+    gyro's turn and the bias estimate stays near the truth."""
+    motion = MotionSpec("move", speed=0.0002, turn=np.radians(0.4))
+    recording = simulate(SimulationSpec(seconds=30.0, seed=10_101, rig_seed=1, motion=motion, errors="realistic",
+                                        field_model="cylinder"), rig)
+    errors, _, smoother = track(rig, recording, true_start=False, motion_model="imu")
+    bias_error = smoother._bias.gyroscope() - recording.attrs["truth_gyro_bias"]
+    assert np.degrees(np.abs(bias_error)).max() < 0.1  # °/s
+    assert np.median(errors[len(errors) // 3:]) < 5e-3  # the last 20 s within the paper's tolerance

@@ -43,7 +43,7 @@ MOTION_MODELS = ("auto", "imu", "constant_velocity", "random_walk")
 REST_QUANTILE = 0.999  # of both rest tests
 REST_WINDOW = 20  # samples (0.4 s at 50 Hz) the rest tests look at
 REST_GYRO_BIAS_SIGMA = np.radians(0.05)  # rad/s: what remains of the gyro bias once estimated
-REST_PROCESS_NOISE_SCALE = 1e-4  # × the random walk's variance between two keys (blocks) at rest
+REST_PROCESS_NOISE_SCALE = 1e-4  # × the random walk's position variance between two keys (blocks) at rest
 
 
 def resolve_motion_model(name, has_gyro, block_samples):

@@ -8,8 +8,11 @@ p + v·(t − t_k), the gravity-direction factor kept), both in ``magfg.estimato
 "random_walk" (the block's factors on the key, ``magfg.estimators.graph_factors``, and a between
 factor whose noise is given per second, default the paper's Qn); "auto" picks "imu" when the
 samples carry gyro readings. A block the IMU says was at rest (``motion.RestDetector``;
-``at_rest``) gets a zero-velocity prior and a tight between factor, so a static sensor's
-information accumulates over the lag and beyond it (marginalized, not forgotten). Samples are
+``at_rest``) gets a zero-velocity prior and a between factor tight in position, so a static
+sensor's information accumulates over the lag and beyond it (marginalized, not forgotten). Its
+orientation stays the gyro's: before the gyro bias is known the rest test cannot tell a slow
+turn (0.4 °/s) from the bias, and a between factor holding the orientation too made the bias
+key absorb the turn, which then drifted the heading by degrees and the track by centimetres. Samples are
 pushed one at a time; when a block completes, the smoother is updated and the estimate
 of the newest key with its marginal covariance is returned — the real-time answer.
 
@@ -90,7 +93,7 @@ class SmootherSettings:
     acceleration_density: float = 0.005  # m/s²/√s: the constant-velocity model's velocity random walk
     start_velocity_sigma: float = 0.05  # m/s: prior on the first velocity key of a graph (the robot's max speed)
     rest_velocity_sigma: float = 1e-4  # m/s: the zero-velocity prior of a block at rest
-    rest_process_noise_scale: float = REST_PROCESS_NOISE_SCALE  # × the random walk's variance between two keys at rest
+    rest_process_noise_scale: float = REST_PROCESS_NOISE_SCALE  # × the random walk's position variance between two keys at rest
     estimate_rig_errors: bool = True  # with a motion model, not self-calibrating: the rig's fixed errors as a key (rig_state)
     young_blocks: int = 10  # a graph of at most this many blocks is iterated at each update ...
     young_iterations: int = 5  # ... this many extra times (module docstring)
@@ -398,8 +401,10 @@ class FixedLagLocalizer:
                 values.insert(bias_key, self._bias)
                 stamps[bias_key] = block.t
         if previous is not None and (model == "random_walk" or tighten):
-            scale = self.settings.process_noise_scale * (self.settings.rest_process_noise_scale if tighten else 1.0)
-            graph.add(gtsam.BetweenFactorPose3(previous, key, gtsam.Pose3(), motion_noise(self.noise, dt, scale)))
+            sigmas = motion_noise(self.noise, dt, self.settings.process_noise_scale).sigmas()
+            if tighten:  # the position held, the orientation left to the IMU (module docstring)
+                sigmas[3:] *= np.sqrt(self.settings.rest_process_noise_scale)
+            graph.add(gtsam.BetweenFactorPose3(previous, key, gtsam.Pose3(), gtsam.noiseModel.Diagonal.Sigmas(sigmas)))
         values.insert(key, initial_pose)
         stamps[key] = block.t
         if self._rig_key is not None:
