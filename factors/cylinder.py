@@ -27,7 +27,7 @@ so loses about log10((r/R)³) digits far away (against 50-digit arithmetic on th
 ``InsideMagnetError``.
 
 Implementation: one numba kernel (compiled on first use, cached on disk) loops over the
-(point, EPM) pairs, each cel running its own cel_steps(kc); numpy only broadcasts the
+(point, EPM) pairs, each cel stopping at its own kc's step count; numpy only broadcasts the
 inputs before it (as views: EPM states shared by many points are not copied) and Python
 raises the errors after it.
 """
@@ -54,32 +54,19 @@ class InsideMagnetError(SingularFieldError):
 
 
 @numba.njit(cache=True)
-def cel_steps(kc):
-    """Number of Bulirsch steps that bring cel(kc, p, a, b) to double precision at this kc.
-
-    The AGM gap shrinks faster for larger kc: 1 step at kc = 1, 4-5 in the rig's workspace,
-    8 at kc = 1e-9 (outside SURFACE_MARGIN, kc > 4e-10: kc is about half the distance to the
-    edge ring). A non-finite kc gives 1.
-    """
-    em, qc, e = 1.0, kc, kc
-    steps = 1
-    while abs(em - qc) > em * CEL_TOLERANCE:
-        em += qc
-        qc = 2.0 * math.sqrt(e)
-        e = qc * em
-        steps += 1
-    return steps
-
-
-@numba.njit(cache=True)
 def _cel(kc, q):
-    """P = cel(kc, 1, 1, −1)/k², Q = cel(kc, 1, 1, 0) and G = q·cel(kc, q², 0, 1) at one kc and q ≥ 0.
+    """P = cel(kc, 1, 1, −1)/k², Q = cel(kc, 1, 1, 0) and G = q·cel(kc, q², 0, 1) at one kc and q ≥ 0,
+    and the number of Bulirsch steps taken.
 
-    Bulirsch's iteration (1969) on three (a, b, p) channels sharing kc, cel_steps(kc) steps.
+    Bulirsch's iteration (1969) on three (a, b, p) channels sharing kc and its AGM of (1, kc),
+    stopped by his test: the step after which the AGM's relative gap was below CEL_TOLERANCE
+    is the last. That is 1 step at kc = 1, 4-5 in the rig's workspace, 8 at kc = 1e-9
+    (outside SURFACE_MARGIN, kc > 4e-10: kc is about half the distance to the edge ring).
     After the analytic first step the P channel is divided by k² = 1 − kc² and the G
     channel's a and p are multiplied by q, so neither cancels nor divides by zero (q = 0
-    gives π/(2 kc)).
+    gives π/(2 kc)). A non-finite kc takes 1 step.
     """
+    more = abs(1.0 - kc) > CEL_TOLERANCE  # the first step's test, on the AGM's start (1, kc)
     em = 1.0 + kc
     qc = 2.0 * math.sqrt(kc)
     e = qc * em
@@ -87,29 +74,34 @@ def _cel(kc, q):
     a_p, b_p, p_p = 0.0, -2.0 / em, em
     a_q, b_q, p_q = 1.0, 2.0 * kc, em
     a_g, b_g, p_g = 1.0, 2.0, kc + q2
-    for _ in range(cel_steps(kc) - 1):
+    steps = 1
+    while more:
         ratio = e / p_p
         a_p, b_p, p_p = a_p + b_p / p_p, 2.0 * (b_p + a_p * ratio), p_p + ratio
         ratio = e / p_q
         a_q, b_q, p_q = a_q + b_q / p_q, 2.0 * (b_q + a_q * ratio), p_q + ratio
         ratio = e / p_g
         a_g, b_g, p_g = a_g + q2 * b_g / p_g, 2.0 * (b_g + a_g * ratio), p_g + q2 * ratio
+        more = abs(em - qc) > em * CEL_TOLERANCE
         em += qc
-        qc = 2.0 * math.sqrt(e)
-        e = qc * em
+        if more:
+            qc = 2.0 * math.sqrt(e)
+            e = qc * em
+        steps += 1
     half_pi = 0.5 * math.pi
     return (half_pi * (b_p + a_p * em) / (em * (em + p_p)),
             half_pi * (b_q + a_q * em) / (em * (em + p_q)),
-            half_pi * (q * b_g + a_g * em) / (em * (q * em + p_g)))
+            half_pi * (q * b_g + a_g * em) / (em * (q * em + p_g)), steps)
 
 
 @numba.njit(cache=True)
 def _cel_channels(kc, q):
-    """P, Q and G of ``_cel`` over flat arrays kc and q (three flat arrays)."""
+    """P, Q, G and the step count of ``_cel`` over flat arrays kc and q (four flat arrays)."""
     P, Q, G = np.empty(kc.size), np.empty(kc.size), np.empty(kc.size)
+    steps = np.empty(kc.size, dtype=np.int64)
     for i in range(kc.size):
-        P[i], Q[i], G[i] = _cel(kc[i], q[i])
-    return P, Q, G
+        P[i], Q[i], G[i], steps[i] = _cel(kc[i], q[i])
+    return P, Q, G, steps
 
 
 @numba.njit(cache=True)
@@ -127,7 +119,7 @@ def _axial_field(rho, z, h):
         root = math.sqrt(d_plus)
         kc = math.sqrt(d_minus) / root
         finite = finite and math.isfinite(kc)
-        P, Q, G = _cel(kc, abs(gamma))
+        P, Q, G, _ = _cel(kc, abs(gamma))
         S = Q - (4.0 * rho / d_plus) * P
         P_over_root3 = P / (root * d_plus)
         Q_over_d_minus = Q / d_minus

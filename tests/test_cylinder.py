@@ -22,7 +22,7 @@ from factors import (
     summed_cylinder_field_world,
     summed_field_world,
 )
-from factors.cylinder import SURFACE_MARGIN, _cel_channels, cel_steps
+from factors.cylinder import SURFACE_MARGIN, _cel_channels
 from factors.gtsam_factors import field_factor, field_norm_factor, noise_model, stacked_block_factor
 from pose_derivatives import numerical_jacobian
 
@@ -76,7 +76,7 @@ def test_cel_matches_carlson_integrals_down_to_the_surface_margin():
     """P, Q and G of every (kc, |γ|) the model can meet, with the bounded step count, to double precision."""
     kc = np.repeat(np.geomspace(0.5 * SURFACE_MARGIN, 1.0, 80), 5)
     q = np.tile([0.0, 1e-12, 1e-3, 0.4, 1.0], 80)
-    P, Q, G = _cel_channels(kc, q)
+    P, Q, G, steps = _cel_channels(kc, q)
     m = 1.0 - kc**2
     Q_ref = kc**2 * special.elliprd(0.0, 1.0, kc**2) / 3.0
     S_ref = special.elliprd(0.0, kc**2, 1.0) / 3.0
@@ -85,7 +85,7 @@ def test_cel_matches_carlson_integrals_down_to_the_surface_margin():
     np.testing.assert_allclose(P, P_ref, rtol=4e-15)
     np.testing.assert_allclose(Q, Q_ref, rtol=4e-15)
     np.testing.assert_allclose(G, G_ref, rtol=5e-14)  # scipy's R_J itself is good to ~2e-14 at kc << |γ|
-    assert cel_steps(1.0) == 1 and cel_steps(0.5 * SURFACE_MARGIN) <= 8
+    assert steps[kc == 1.0].max() == 1 and steps.max() <= 8
 
 
 def test_matches_magpylib_over_the_workspace(rng):
@@ -349,7 +349,7 @@ def reference_field(position, epm_position, epm_axis, epm_moment, radius, length
     ones = np.ones_like(kcf)
     qs, a = [ones, ones, q], [0 * ones, ones, ones]
     b, p = [-2 / em, 2 * kcf, 2 * ones], [em, em, kcf + q**2]
-    for _ in range(cel_steps(kcf.min()) - 1):
+    for _ in range(_cel_channels(kcf.min(keepdims=True), np.zeros(1))[3][0] - 1):
         for c in range(3):
             ratio = e / p[c]
             a[c], b[c], p[c] = a[c] + qs[c] ** 2 * b[c] / p[c], 2 * (b[c] + a[c] * ratio), p[c] + qs[c] ** 2 * ratio
