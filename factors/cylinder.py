@@ -105,9 +105,10 @@ def _cel_channels(kc, q):
 
 
 @numba.njit(cache=True)
-def _axial_field(rho, z, h):
+def _axial_field(rho, z, h, with_gradient):
     """B_ρ/ρ, B_z, ∂_z B_ρ, ∂_z B_z at one ρ ≥ 0 and z (radii; h the half-length in radii),
-    in units J and J/R, and whether cel met a non-finite kc."""
+    in units J and J/R (the last two 0 unless ``with_gradient``), and whether cel met a
+    non-finite kc."""
     gamma = (1.0 - rho) / (1.0 + rho)
     signed_gamma = (1.0 - gamma) * (1.0 if gamma > 0.0 else (-1.0 if gamma < 0.0 else 0.0))
     br_over_rho = bz = dz_br = dz_bz = 0.0
@@ -122,28 +123,30 @@ def _axial_field(rho, z, h):
         P, Q, G, _ = _cel(kc, abs(gamma))
         S = Q - (4.0 * rho / d_plus) * P
         P_over_root3 = P / (root * d_plus)
-        Q_over_d_minus = Q / d_minus
         br_over_rho += s * P_over_root3
         bz += s * zeta * (Q + S + signed_gamma * G) / root
-        dz_br += s * zeta * (P_over_root3 / d_plus + Q_over_d_minus / (root * d_plus))
-        dz_bz += s * ((1.0 - rho) * Q_over_d_minus + (1.0 + rho) * S / d_plus) / root
+        if with_gradient:
+            Q_over_d_minus = Q / d_minus
+            dz_br += s * zeta * (P_over_root3 / d_plus + Q_over_d_minus / (root * d_plus))
+            dz_bz += s * ((1.0 - rho) * Q_over_d_minus + (1.0 + rho) * S / d_plus) / root
     return ((4.0 / math.pi) * br_over_rho, bz / (math.pi * (1.0 + rho)), (4.0 / math.pi) * rho * dz_br,
             dz_bz / math.pi, finite)
 
 
 @numba.njit(cache=True)
-def _field_kernel(position, epm_position, epm_axis, epm_moment, radius, length):
+def _field_kernel(position, epm_position, epm_axis, epm_moment, radius, length, with_gradient=True):
     """Summed field and gradient of (point, EPM) pairs over a 2-D batch (A, B), skipping pairs inside a magnet.
 
     position (A, B, 3) m; epm_position, epm_axis (A, B, m, 3); epm_moment, radius, length
     (A, B, m); any strides, so broadcast inputs need no copies. Returns field (A, B, 3) T,
-    gradient (A, B, 3, 3) T/m, inside (A, B) bool (the point is inside or on at least one
+    gradient (A, B, 3, 3) T/m (or (0, 0, 3, 3), not computed, unless ``with_gradient``; the
+    field is the same to the bit either way), inside (A, B) bool (the point is inside or on at least one
     magnet: its sums lack those magnets), the first inside pair as (count of inside pairs,
     ρ, z, h in radii), and a status code (_OK, _ZERO_AXIS, _NON_FINITE).
     """
     n_a, n_b, m = epm_moment.shape
     field = np.zeros((n_a, n_b, 3))
-    gradient = np.zeros((n_a, n_b, 3, 3))
+    gradient = np.zeros((n_a, n_b, 3, 3) if with_gradient else (0, 0, 3, 3))
     inside = np.zeros((n_a, n_b), dtype=np.bool_)
     first_inside = np.zeros(4)
     status = _OK
@@ -174,13 +177,15 @@ def _field_kernel(position, epm_position, epm_axis, epm_moment, radius, length):
                 first_inside[0] += 1.0
                 inside[a, b] = True
                 continue
-            br_over_rho, bz, dz_br, dz_bz, finite = _axial_field(rho, z, h)
+            br_over_rho, bz, dz_br, dz_bz, finite = _axial_field(rho, z, h, with_gradient)
             if not finite:
                 status = _NON_FINITE
             # J = μ0 m / (π R² L) in T, and J / R for the gradient.
             polarization = (4.0 * MU0_OVER_4PI) * epm_moment[a, b, j] * axis_norm / (R * R * length[a, b, j])
             for k in range(3):
                 field[a, b, k] += polarization * (br_over_rho * w[k] + bz * axis[k])
+            if not with_gradient:
+                continue
             # dB/dp = (J/R) [B_ρ/ρ I + (∂zBz − B_ρ/ρ) a aᵀ + (∂ρBρ − B_ρ/ρ) w wᵀ + ∂zBρ (w aᵀ + a wᵀ)],
             # w = ρ̂, ∂ρBρ = −∂zBz − B_ρ/ρ; summed as U + Uᵀ + c I with
             # U = a (½α a + ∂zBρ w)ᵀ + w (½β w)ᵀ, exactly symmetric.
@@ -195,6 +200,8 @@ def _field_kernel(position, epm_position, epm_axis, epm_moment, radius, length):
                 for l in range(3):
                     u[k, l] += axis[k] * (half_alpha * axis[l] + along * w[l]) + w[k] * half_beta * w[l]
             trace_part += scale * br_over_rho
+        if not with_gradient:
+            continue
         for k in range(3):
             for l in range(3):
                 gradient[a, b, k, l] = u[k, l] + u[l, k]
@@ -223,9 +230,9 @@ def summed_cylinder_field_world(position, epm_position, epm_axis, epm_moment, ra
     return _summed_field(position, epm_position, epm_axis, epm_moment, *_check_geometry(radius, length))
 
 
-def _summed_field(position, epm_position, epm_axis, epm_moment, radius, length, inside="raise"):
+def _summed_field(position, epm_position, epm_axis, epm_moment, radius, length, inside="raise", with_gradient=True):
     """``summed_cylinder_field_world`` with radius and length already checked; ``inside`` as in
-    ``CylinderField``."""
+    ``CylinderField``. Without ``with_gradient`` returns the field alone, not computing the gradient."""
     position = np.asarray(position, dtype=float)
     epm_position = np.asarray(epm_position, dtype=float)
     epm_axis = np.asarray(epm_axis, dtype=float)
@@ -250,7 +257,8 @@ def _summed_field(position, epm_position, epm_axis, epm_moment, radius, length, 
     batch_epm_position, batch_axis = view(epm_position, shape + (3,)), view(epm_axis, shape + (3,))
     batch_moment = view(epm_moment, shape)
     field, gradient, inside_point, first_inside, status = _field_kernel(
-        batch_position, batch_epm_position, batch_axis, batch_moment, view(radius, shape), view(length, shape))
+        batch_position, batch_epm_position, batch_axis, batch_moment, view(radius, shape), view(length, shape),
+        with_gradient)
     if status == _ZERO_AXIS:
         raise ValueError("an EPM magnetisation axis is the zero vector")
     if first_inside[0] and inside == "raise":
@@ -263,10 +271,13 @@ def _summed_field(position, epm_position, epm_axis, epm_moment, radius, length, 
     if status == _NON_FINITE:
         raise ValueError("field requested at a non-finite position")
     if first_inside[0]:
-        field[inside_point], gradient[inside_point] = summed_field_world(
-            batch_position[inside_point], batch_epm_position[inside_point], batch_axis[inside_point],
-            batch_moment[inside_point])
-    return field.reshape(batch + (3,)), gradient.reshape(batch + (3, 3))
+        stand_in = summed_field_world(batch_position[inside_point], batch_epm_position[inside_point],
+                                      batch_axis[inside_point], batch_moment[inside_point])
+        field[inside_point] = stand_in[0]
+        if with_gradient:
+            gradient[inside_point] = stand_in[1]
+    field = field.reshape(batch + (3,))
+    return (field, gradient.reshape(batch + (3, 3))) if with_gradient else field
 
 
 @dataclass(frozen=True)
@@ -294,3 +305,9 @@ class CylinderField:
 
     def __call__(self, position, epm_position, epm_axis, epm_moment):
         return _summed_field(position, epm_position, epm_axis, epm_moment, *self._checked, inside=self.inside)
+
+    def field(self, position, epm_position, epm_axis, epm_moment):
+        """The field alone (..., 3) T, world frame: the call's first output to the bit, without the
+        gradient's work (for simulators, which read the field only)."""
+        return _summed_field(position, epm_position, epm_axis, epm_moment, *self._checked, inside=self.inside,
+                             with_gradient=False)

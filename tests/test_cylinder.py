@@ -429,3 +429,20 @@ def test_broadcast_inputs_give_the_per_point_answer_bit_for_bit():
             np.testing.assert_array_equal(gradient[p, k], one_gradient)
             np.testing.assert_array_equal(deep_field[p, :, k], np.broadcast_to(one_field, (3, 3)))
             np.testing.assert_array_equal(deep_gradient[p, :, k], np.broadcast_to(one_gradient, (3, 3, 3)))
+
+
+def test_the_field_alone_is_the_full_calls_field_bit_for_bit(rng):
+    """``CylinderField.field`` skips the gradient's work, not a bit of the field: broadcast views,
+    copies, non-unit axes, and a point inside a magnet (refused, or given the dipole's field)."""
+    points = rng.uniform(-0.1, 0.1, size=(2000, 1, 3))
+    centres = rng.uniform(0.2, 0.3, size=(5, 2, 3)) * rng.choice([-1.0, 1.0], size=(5, 2, 3))
+    axes = random_axes(rng, (5, 2)) * rng.uniform(0.5, 2.0, size=(5, 2, 1))
+    moments = [MOMENT, 0.5 * MOMENT]
+    points[7, 0] = centres[3, 1] + 0.01 * random_axes(rng, ())  # inside the second magnet of configuration 3
+    model = CylinderField(RADIUS, LENGTH, inside="dipole")
+    for some in (points, points[:9]):  # views, copies
+        field = model.field(some, centres, axes, moments)
+        assert field.shape == some.shape[:1] + (5, 3)
+        np.testing.assert_array_equal(field, model(some, centres, axes, moments)[0])
+    with pytest.raises(InsideMagnetError):
+        CYLINDER.field(points, centres, axes, moments)

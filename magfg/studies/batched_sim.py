@@ -5,7 +5,8 @@ same n EPM configurations, without flattening P × n copies of the EPM states an
 the field gradient the sensor model does not need. It draws its noise in exactly the
 order ``read_sensors`` would on the flattened (pose-major) batch, so the two agree
 reading for reading (tests/test_studies.py checks it). The field is the rig's truth model
-(``Rig.true_field_model``); for the point dipole a component-wise kernel computes it faster.
+(``Rig.true_field_model``, the cylinder's field without its gradient); for the point dipole a
+component-wise kernel computes it faster.
 
 A ``Scenario`` is everything a batched run needs: truth poses, the EPM path, the fixed
 rig errors and the seed of the sensor noise.
@@ -79,8 +80,8 @@ def read_shared_path(rig, rotation, position, epm_position, epm_axis, epm_moment
         field_world = _field_components(position, true_epm_position, moment_vector)
     else:
         sensor_position = position[:, None, :] if position.ndim == 2 else position
-        field, _ = rig.true_field_model(sensor_position, true_epm_position, true_epm_axis,
-                                        np.asarray(epm_moment, dtype=float) * errors.moment_scale)
+        field = rig.true_field_model.field(sensor_position, true_epm_position, true_epm_axis,
+                                           np.asarray(epm_moment, dtype=float) * errors.moment_scale)
         field_world = [field[..., i] for i in range(3)]
     field_sensor = np.stack(_to_sensor(rotation, field_world), axis=-1)
     at_rest = [np.full((1, 1), f) for f in -rig.gravity_world]  # specific force at rest, m/s², world
