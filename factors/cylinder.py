@@ -71,15 +71,16 @@ def _cel(kc, q):
     qc = 2.0 * math.sqrt(kc)
     e = qc * em
     q2 = q * q
-    a_p, b_p, p_p = 0.0, -2.0 / em, em
-    a_q, b_q, p_q = 1.0, 2.0 * kc, em
+    p_pq = em  # P's and Q's p (p = 1 in both): the same in every step
+    a_p, b_p = 0.0, -2.0 / em
+    a_q, b_q = 1.0, 2.0 * kc
     a_g, b_g, p_g = 1.0, 2.0, kc + q2
     steps = 1
     while more:
-        ratio = e / p_p
-        a_p, b_p, p_p = a_p + b_p / p_p, 2.0 * (b_p + a_p * ratio), p_p + ratio
-        ratio = e / p_q
-        a_q, b_q, p_q = a_q + b_q / p_q, 2.0 * (b_q + a_q * ratio), p_q + ratio
+        ratio = e / p_pq
+        a_p, b_p = a_p + b_p / p_pq, 2.0 * (b_p + a_p * ratio)
+        a_q, b_q = a_q + b_q / p_pq, 2.0 * (b_q + a_q * ratio)
+        p_pq += ratio
         ratio = e / p_g
         a_g, b_g, p_g = a_g + q2 * b_g / p_g, 2.0 * (b_g + a_g * ratio), p_g + q2 * ratio
         more = abs(em - qc) > em * CEL_TOLERANCE
@@ -89,8 +90,9 @@ def _cel(kc, q):
             e = qc * em
         steps += 1
     half_pi = 0.5 * math.pi
-    return (half_pi * (b_p + a_p * em) / (em * (em + p_p)),
-            half_pi * (b_q + a_q * em) / (em * (em + p_q)),
+    pq_denominator = em * (em + p_pq)
+    return (half_pi * (b_p + a_p * em) / pq_denominator,
+            half_pi * (b_q + a_q * em) / pq_denominator,
             half_pi * (q * b_g + a_g * em) / (em * (q * em + p_g)), steps)
 
 
