@@ -54,6 +54,46 @@ class InsideMagnetError(SingularFieldError):
 
 
 @numba.njit(cache=True)
+def _cel_start(kc, q2):
+    """Bulirsch's cel (1969) after its first step, done analytically: the state that ``_cel_step``
+    advances, (more steps?, em, qc, e, the P and Q channels' shared p, a_P, b_P, a_Q, b_Q, a_G,
+    b_G, p_G, steps taken), for one kc and q2 = q² (see ``_cel``)."""
+    em = 1.0 + kc
+    qc = 2.0 * math.sqrt(kc)
+    more = abs(1.0 - kc) > CEL_TOLERANCE  # the first step's test, on the AGM's start (1, kc)
+    return more, em, qc, qc * em, em, 0.0, -2.0 / em, 1.0, 2.0 * kc, 1.0, 2.0, kc + q2, 1
+
+
+@numba.njit(cache=True)
+def _cel_step(state, q2):
+    """One more Bulirsch step of the three channels and their shared AGM of (1, kc); it is the last
+    one (more = False) if the AGM's relative gap before it was below CEL_TOLERANCE."""
+    _, em, qc, e, p, a_p, b_p, a_q, b_q, a_g, b_g, p_g, steps = state
+    ratio = e / p
+    a_p, b_p = a_p + b_p / p, 2.0 * (b_p + a_p * ratio)
+    a_q, b_q = a_q + b_q / p, 2.0 * (b_q + a_q * ratio)
+    p += ratio
+    ratio = e / p_g
+    a_g, b_g, p_g = a_g + q2 * b_g / p_g, 2.0 * (b_g + a_g * ratio), p_g + q2 * ratio
+    more = abs(em - qc) > em * CEL_TOLERANCE
+    em += qc
+    if more:
+        qc = 2.0 * math.sqrt(e)
+        e = qc * em
+    return more, em, qc, e, p, a_p, b_p, a_q, b_q, a_g, b_g, p_g, steps + 1
+
+
+@numba.njit(cache=True)
+def _cel_values(state, q):
+    """P, Q and G from the state of the last step."""
+    _, em, _, _, p, a_p, b_p, a_q, b_q, a_g, b_g, p_g, _ = state
+    half_pi = 0.5 * math.pi
+    pq_denominator = em * (em + p)
+    return (half_pi * (b_p + a_p * em) / pq_denominator, half_pi * (b_q + a_q * em) / pq_denominator,
+            half_pi * (q * b_g + a_g * em) / (em * (q * em + p_g)))
+
+
+@numba.njit(cache=True)
 def _cel(kc, q):
     """P = cel(kc, 1, 1, −1)/k², Q = cel(kc, 1, 1, 0) and G = q·cel(kc, q², 0, 1) at one kc and q ≥ 0,
     and the number of Bulirsch steps taken.
@@ -64,36 +104,27 @@ def _cel(kc, q):
     (outside SURFACE_MARGIN, kc > 4e-10: kc is about half the distance to the edge ring).
     After the analytic first step the P channel is divided by k² = 1 − kc² and the G
     channel's a and p are multiplied by q, so neither cancels nor divides by zero (q = 0
-    gives π/(2 kc)). A non-finite kc takes 1 step.
+    gives π/(2 kc)). P and Q (p = 1 in both) share their p. A non-finite kc takes 1 step.
     """
-    more = abs(1.0 - kc) > CEL_TOLERANCE  # the first step's test, on the AGM's start (1, kc)
-    em = 1.0 + kc
-    qc = 2.0 * math.sqrt(kc)
-    e = qc * em
     q2 = q * q
-    p_pq = em  # P's and Q's p (p = 1 in both): the same in every step
-    a_p, b_p = 0.0, -2.0 / em
-    a_q, b_q = 1.0, 2.0 * kc
-    a_g, b_g, p_g = 1.0, 2.0, kc + q2
-    steps = 1
-    while more:
-        ratio = e / p_pq
-        a_p, b_p = a_p + b_p / p_pq, 2.0 * (b_p + a_p * ratio)
-        a_q, b_q = a_q + b_q / p_pq, 2.0 * (b_q + a_q * ratio)
-        p_pq += ratio
-        ratio = e / p_g
-        a_g, b_g, p_g = a_g + q2 * b_g / p_g, 2.0 * (b_g + a_g * ratio), p_g + q2 * ratio
-        more = abs(em - qc) > em * CEL_TOLERANCE
-        em += qc
-        if more:
-            qc = 2.0 * math.sqrt(e)
-            e = qc * em
-        steps += 1
-    half_pi = 0.5 * math.pi
-    pq_denominator = em * (em + p_pq)
-    return (half_pi * (b_p + a_p * em) / pq_denominator,
-            half_pi * (b_q + a_q * em) / pq_denominator,
-            half_pi * (q * b_g + a_g * em) / (em * (q * em + p_g)), steps)
+    state = _cel_start(kc, q2)
+    while state[0]:
+        state = _cel_step(state, q2)
+    return _cel_values(state, q) + (state[-1],)
+
+
+@numba.njit(cache=True)
+def _cel_pair(kc_top, kc_bottom, q):
+    """P, Q and G of ``_cel`` at two kc sharing q (a magnet's two ends), bit for bit, their steps
+    interleaved so that the two chains of dependent divisions and square roots overlap."""
+    q2 = q * q
+    top, bottom = _cel_start(kc_top, q2), _cel_start(kc_bottom, q2)
+    while top[0] or bottom[0]:
+        if top[0]:
+            top = _cel_step(top, q2)
+        if bottom[0]:
+            bottom = _cel_step(bottom, q2)
+    return _cel_values(top, q), _cel_values(bottom, q)
 
 
 @numba.njit(cache=True)
@@ -107,22 +138,26 @@ def _cel_channels(kc, q):
 
 
 @numba.njit(cache=True)
+def _end(rho, zeta):
+    """One end's ζ, D = (1 + ρ)² + ζ², D' = (1 − ρ)² + ζ², √D and kc = √(D'/D) (radii, see the module docstring)."""
+    zeta2 = zeta * zeta
+    d_plus = (1.0 + rho) ** 2 + zeta2
+    d_minus = (1.0 - rho) ** 2 + zeta2
+    root = math.sqrt(d_plus)
+    return zeta, d_plus, d_minus, root, math.sqrt(d_minus) / root
+
+
+@numba.njit(cache=True)
 def _axial_field(rho, z, h, with_gradient):
     """B_ρ/ρ, B_z, ∂_z B_ρ, ∂_z B_z at one ρ ≥ 0 and z (radii; h the half-length in radii),
     in units J and J/R (the last two 0 unless ``with_gradient``), and whether cel met a
     non-finite kc."""
     gamma = (1.0 - rho) / (1.0 + rho)
     signed_gamma = (1.0 - gamma) * (1.0 if gamma > 0.0 else (-1.0 if gamma < 0.0 else 0.0))
+    top, bottom = _end(rho, z + h), _end(rho, z - h)
+    cel_top, cel_bottom = _cel_pair(top[4], bottom[4], abs(gamma))
     br_over_rho = bz = dz_br = dz_bz = 0.0
-    finite = True
-    for zeta, s in ((z + h, 1.0), (z - h, -1.0)):  # the two ends, Σ s f
-        zeta2 = zeta * zeta
-        d_plus = (1.0 + rho) ** 2 + zeta2
-        d_minus = (1.0 - rho) ** 2 + zeta2
-        root = math.sqrt(d_plus)
-        kc = math.sqrt(d_minus) / root
-        finite = finite and math.isfinite(kc)
-        P, Q, G, _ = _cel(kc, abs(gamma))
+    for (zeta, d_plus, d_minus, root, _), (P, Q, G), s in ((top, cel_top, 1.0), (bottom, cel_bottom, -1.0)):  # Σ s f
         S = Q - (4.0 * rho / d_plus) * P
         P_over_root3 = P / (root * d_plus)
         br_over_rho += s * P_over_root3
@@ -132,7 +167,7 @@ def _axial_field(rho, z, h, with_gradient):
             dz_br += s * zeta * (P_over_root3 / d_plus + Q_over_d_minus / (root * d_plus))
             dz_bz += s * ((1.0 - rho) * Q_over_d_minus + (1.0 + rho) * S / d_plus) / root
     return ((4.0 / math.pi) * br_over_rho, bz / (math.pi * (1.0 + rho)), (4.0 / math.pi) * rho * dz_br,
-            dz_bz / math.pi, finite)
+            dz_bz / math.pi, math.isfinite(top[4]) and math.isfinite(bottom[4]))
 
 
 @numba.njit(cache=True)
