@@ -27,9 +27,10 @@ so loses about log10((r/R)³) digits far away (against 50-digit arithmetic on th
 ``InsideMagnetError``.
 
 Implementation: one numba kernel (compiled on first use, cached on disk) loops over the
-(point, EPM) pairs, each cel stopping at its own kc's step count; numpy only broadcasts the
-inputs before it (as views: EPM states shared by many points are not copied) and Python
-raises the errors after it.
+(point, EPM) pairs, each cel stopping at its own kc's step count (a magnet's two ends in
+step); numpy only broadcasts the inputs before it (as views: EPM states shared by many
+points are not copied, and the kernel works out their constants once) and Python raises
+the errors after it.
 """
 
 import math
@@ -171,6 +172,33 @@ def _axial_field(rho, z, h, with_gradient):
 
 
 @numba.njit(cache=True)
+def _magnet_table(epm_axis, epm_moment, radius, length):
+    """Per magnet: unit axis, R (m), h = L/(2R) (radii), J = μ0 m / (π R² L) (T) and J/R (T/m), as
+    (A or 1, B or 1, m, 7), and whether every axis is non-zero (arguments as ``_field_kernel``).
+
+    A batch axis along which all four inputs are broadcast (stride 0) has length 1: magnets
+    shared by many points are worked out once, not once per point.
+    """
+    n_a, n_b, m = epm_moment.shape
+    shared_a = epm_axis.strides[0] == 0 and epm_moment.strides[0] == 0 and radius.strides[0] == 0 and length.strides[0] == 0
+    shared_b = epm_axis.strides[1] == 0 and epm_moment.strides[1] == 0 and radius.strides[1] == 0 and length.strides[1] == 0
+    table = np.empty((1 if shared_a else n_a, 1 if shared_b else n_b, m, 7))
+    for a in range(table.shape[0]):
+        for b in range(table.shape[1]):
+            for j in range(m):
+                axis_norm = math.sqrt(epm_axis[a, b, j, 0] ** 2 + epm_axis[a, b, j, 1] ** 2 + epm_axis[a, b, j, 2] ** 2)
+                if axis_norm == 0.0:
+                    return table, False
+                t, R, L = table[a, b, j], radius[a, b, j], length[a, b, j]
+                for k in range(3):
+                    t[k] = epm_axis[a, b, j, k] / axis_norm
+                t[3], t[4] = R, 0.5 * L / R
+                t[5] = (4.0 * MU0_OVER_4PI) * epm_moment[a, b, j] * axis_norm / (R * R * L)  # a non-unit axis scales m
+                t[6] = t[5] / R
+    return table, True
+
+
+@numba.njit(cache=True)
 def _field_kernel(position, epm_position, epm_axis, epm_moment, radius, length, with_gradient=True):
     """Summed field and gradient of (point, EPM) pairs over a 2-D batch (A, B), skipping pairs inside a magnet.
 
@@ -187,27 +215,27 @@ def _field_kernel(position, epm_position, epm_axis, epm_moment, radius, length, 
     inside = np.zeros((n_a, n_b), dtype=np.bool_)
     first_inside = np.zeros(4)
     status = _OK
-    r, axis, w, u = np.empty(3), np.empty(3), np.empty(3), np.zeros((3, 3))
+    table, axes_ok = _magnet_table(epm_axis, epm_moment, radius, length)
+    if not axes_ok:
+        return field, gradient, inside, first_inside, _ZERO_AXIS
+    a_step, b_step = int(table.shape[0] > 1), int(table.shape[1] > 1)  # 0: that axis of the table is shared
+    r, w, u = np.empty(3), np.empty(3), np.zeros((3, 3))
     for i in range(n_a * n_b):
         a, b = divmod(i, n_b)
         u[:] = 0.0
         trace_part = 0.0
         for j in range(m):
-            axis_norm = math.sqrt(epm_axis[a, b, j, 0] ** 2 + epm_axis[a, b, j, 1] ** 2 + epm_axis[a, b, j, 2] ** 2)
-            if axis_norm == 0.0:
-                return field, gradient, inside, first_inside, _ZERO_AXIS
-            R = radius[a, b, j]
+            magnet = table[a * a_step, b * b_step, j]
+            axis, R, h, polarization, scale = magnet[:3], magnet[3], magnet[4], magnet[5], magnet[6]
             z = 0.0
             for k in range(3):
                 r[k] = (position[a, b, k] - epm_position[a, b, j, k]) / R
-                axis[k] = epm_axis[a, b, j, k] / axis_norm
                 z += r[k] * axis[k]
             rho2 = 0.0
             for k in range(3):
                 w[k] = r[k] - z * axis[k]  # the ρ vector (radii), made ρ̂ below
                 rho2 += w[k] * w[k]
             rho = math.sqrt(rho2)
-            h = 0.5 * length[a, b, j] / R
             if rho <= 1.0 + SURFACE_MARGIN and abs(z) <= h + SURFACE_MARGIN:
                 if first_inside[0] == 0.0:
                     first_inside[1], first_inside[2], first_inside[3] = rho, z, h
@@ -217,8 +245,6 @@ def _field_kernel(position, epm_position, epm_axis, epm_moment, radius, length, 
             br_over_rho, bz, dz_br, dz_bz, finite = _axial_field(rho, z, h, with_gradient)
             if not finite:
                 status = _NON_FINITE
-            # J = μ0 m / (π R² L) in T, and J / R for the gradient.
-            polarization = (4.0 * MU0_OVER_4PI) * epm_moment[a, b, j] * axis_norm / (R * R * length[a, b, j])
             for k in range(3):
                 field[a, b, k] += polarization * (br_over_rho * w[k] + bz * axis[k])
             if not with_gradient:
@@ -226,7 +252,6 @@ def _field_kernel(position, epm_position, epm_axis, epm_moment, radius, length, 
             # dB/dp = (J/R) [B_ρ/ρ I + (∂zBz − B_ρ/ρ) a aᵀ + (∂ρBρ − B_ρ/ρ) w wᵀ + ∂zBρ (w aᵀ + a wᵀ)],
             # w = ρ̂, ∂ρBρ = −∂zBz − B_ρ/ρ; summed as U + Uᵀ + c I with
             # U = a (½α a + ∂zBρ w)ᵀ + w (½β w)ᵀ, exactly symmetric.
-            scale = polarization / R
             inv_rho = 1.0 / max(rho, 1e-300)  # w = ρ̂, or a vector no longer than 1 on the axis
             for k in range(3):
                 w[k] *= inv_rho

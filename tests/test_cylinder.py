@@ -242,6 +242,10 @@ def test_bad_inputs_are_refused_with_a_reason():
         CYLINDER(np.array([np.nan, 0, 0]), centre, axis, moment)
     with pytest.raises(ValueError, match="zero vector"):
         CYLINDER(np.zeros(3), centre, np.zeros((1, 3)), moment)
+    axes = np.tile(axis, (3, 1, 1))
+    axes[2] = 0.0  # the last of 3 configurations, shared by 5000 points (as broadcast views)
+    with pytest.raises(ValueError, match="zero vector"):
+        CYLINDER(np.zeros((5000, 1, 3)), centre, axes, moment)
     for radius, length in ((0.0, 0.1), (0.05, -1.0), (np.inf, 0.1)):
         with pytest.raises(ValueError, match="positive and finite"):
             CylinderField(radius, length)
