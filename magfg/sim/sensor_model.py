@@ -68,8 +68,9 @@ class RigDrift:
 
 
 def quantize_and_saturate(value, lsb, full_range):
-    """Round to the LSB and clip at ±range; returns (reading, saturated (N,) bool)."""
-    saturated = np.any(np.abs(value) >= full_range, axis=-1)
+    """Round 3-vectors value (..., 3) to the LSB and clip at ±range; returns (reading, saturated (...) bool)."""
+    over = np.abs(value) >= full_range
+    saturated = over[..., 0] | over[..., 1] | over[..., 2]  # np.any(axis=-1) is ~5× slower on a length-3 axis
     reading = np.clip(np.round(value / lsb) * lsb, -full_range, full_range)
     return reading, saturated
 
