@@ -6,9 +6,13 @@ field + gradient call for n = 20 points, m = 2 EPMs, both models; (3) the time o
 linearization of the stacked block factor (n = 20 EPM configurations, m = 2 EPMs), with and
 without the norm rows, for the dipole and the cylinder, and their ratio (target: cylinder
 ≤ 3× dipole); (4) field + gradient evaluations per second of both models for 1, 20 and
-10,000 field points (m = 2, one core); (5) the fixed-lag smoother's per-sample latency with
-the rig's (cylinder) field model (target: p99 ≤ 2 ms), from bench_estimators.
-Each timing figure is the best of several repeats, interleaved so that both models see the
+10,000 field points (m = 2, one core); (5) the batched calls of the 10,000-pose study
+(observer10k): the rig's cylinder model for 10,000 poses × n = 20 configurations × m = 2 EPMs
+(poses against shared EPM states), with the gradient (the EKF's call) and without it (the
+simulator's), in ns per (point, EPM) pair, and one ``BatchedEKF.update`` of 10,000 filters
+(target ≤ 100 ms); (6) the fixed-lag smoother's per-sample latency with the rig's (cylinder)
+field model (target: p99 ≤ 2 ms), from bench_estimators.
+Each timing figure is the best of several repeats, interleaved so that all variants see the
 same machine load. Run: python benchmarks/bench_cylinder.py [--latency-poses 3]
 """
 
@@ -18,6 +22,7 @@ import os
 import subprocess
 import sys
 import tempfile
+import time
 import timeit
 
 import gtsam
@@ -28,6 +33,8 @@ from bench_estimators import measure_latency  # a sibling script: benchmarks/ is
 from factors import make_field_model
 from factors.gtsam_factors import noise_model, stacked_block_factor, stacked_block_rows
 from magfg.core.rig import load_rig
+from magfg.estimators.ekf import BatchedEKF
+from magfg.studies.batched_sim import make_scenario
 
 REPEATS = 9
 # A fresh interpreter's import and first call of the cylinder model; prints its seconds.
@@ -104,6 +111,34 @@ def evaluation_rates(models, rig, rng):
     return rates
 
 
+def batched_seconds(rig, poses, n):
+    """Best seconds of the study's batched calls: the rig's field model with and without the gradient
+    for ``poses`` static sensors × n configurations of 2 EPMs, and one update of ``poses`` filters
+    (from T0 = I, a fresh filter each time) on the block of readings those n configurations give."""
+    scenario = make_scenario(rig, 2, n, 1, poses, seed=0)
+    readings = scenario.block_readings(rig, 0, np.random.default_rng(scenario.noise_seed))
+    model, points = rig.field_model, scenario.position[:, None, :]
+    configurations = (scenario.epm_position, scenario.epm_axis, scenario.epm_moment)
+
+    def update():
+        ekf = BatchedEKF(rig, poses, scenario.epm_moment)
+        start = time.perf_counter()
+        ekf.update(readings["accel"], readings["mag"], scenario.epm_position, scenario.epm_axis,
+                   mag_valid=~readings["mag_saturated"], accel_valid=~readings["accel_saturated"])
+        return time.perf_counter() - start
+
+    calls = {"field + gradient": lambda: timeit.timeit(lambda: model(points, *configurations), number=1),
+             "field": lambda: timeit.timeit(lambda: model.field(points, *configurations), number=1),
+             "update": update}
+    for call in calls.values():  # numba's first calls, compiling or loading its cache
+        call()
+    times = {name: [] for name in calls}
+    for _ in range(REPEATS):
+        for name, call in calls.items():
+            times[name].append(call())
+    return {name: min(t) for name, t in times.items()}
+
+
 def main():
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--latency-poses", type=int, default=3, help="60-s recordings for the smoother's latency")
@@ -132,6 +167,14 @@ def main():
     for batch in (1, 20, 10_000):
         print(f"  {batch:>6} points: dipole {rates[('dipole', batch)]:12.0f}/s, "
               f"cylinder {rates[('cylinder', batch)]:12.0f}/s")
+    poses, n = 10_000, 20
+    seconds = batched_seconds(rig, poses, n)
+    pairs = poses * n * 2
+    print(f"observer10k's batched calls, {poses} poses × n = {n} configurations × m = 2 EPMs (one core):")
+    print(f"  cylinder field + gradient: {seconds['field + gradient'] * 1e3:6.1f} ms "
+          f"({seconds['field + gradient'] / pairs * 1e9:.0f} ns per pair)")
+    print(f"  cylinder field alone:      {seconds['field'] * 1e3:6.1f} ms ({seconds['field'] / pairs * 1e9:.0f} ns per pair)")
+    print(f"  BatchedEKF.update, {poses} filters: {seconds['update'] * 1e3:6.1f} ms (target <= 100 ms)")
     measure_latency(rig, poses=args.latency_poses, seconds=60.0)
 
 
