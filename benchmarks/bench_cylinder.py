@@ -173,7 +173,8 @@ def main():
     print(f"observer10k's batched calls, {poses} poses × n = {n} configurations × m = 2 EPMs (one core):")
     print(f"  cylinder field + gradient: {seconds['field + gradient'] * 1e3:6.1f} ms "
           f"({seconds['field + gradient'] / pairs * 1e9:.0f} ns per pair)")
-    print(f"  cylinder field alone:      {seconds['field'] * 1e3:6.1f} ms ({seconds['field'] / pairs * 1e9:.0f} ns per pair)")
+    print(f"  cylinder field alone:      {seconds['field'] * 1e3:6.1f} ms "
+          f"({seconds['field'] / pairs * 1e9:.0f} ns per pair)")
     print(f"  BatchedEKF.update, {poses} filters: {seconds['update'] * 1e3:6.1f} ms (target <= 100 ms)")
     measure_latency(rig, poses=args.latency_poses, seconds=60.0)
 

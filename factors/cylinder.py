@@ -140,7 +140,7 @@ def _cel_channels(kc, q):
 
 @numba.njit(cache=True)
 def _end(rho, zeta):
-    """One end's ζ, D = (1 + ρ)² + ζ², D' = (1 − ρ)² + ζ², √D and kc = √(D'/D) (radii, see the module docstring)."""
+    """One end's ζ, D = (1 + ρ)² + ζ², D' = (1 − ρ)² + ζ², √D and kc = √(D'/D) (lengths in radii)."""
     zeta2 = zeta * zeta
     d_plus = (1.0 + rho) ** 2 + zeta2
     d_minus = (1.0 - rho) ** 2 + zeta2
@@ -158,7 +158,8 @@ def _axial_field(rho, z, h, with_gradient):
     top, bottom = _end(rho, z + h), _end(rho, z - h)
     cel_top, cel_bottom = _cel_pair(top[4], bottom[4], abs(gamma))
     br_over_rho = bz = dz_br = dz_bz = 0.0
-    for (zeta, d_plus, d_minus, root, _), (P, Q, G), s in ((top, cel_top, 1.0), (bottom, cel_bottom, -1.0)):  # Σ s f
+    ends = ((top, cel_top, 1.0), (bottom, cel_bottom, -1.0))
+    for (zeta, d_plus, d_minus, root, _), (P, Q, G), s in ends:  # Σ s f
         S = Q - (4.0 * rho / d_plus) * P
         P_over_root3 = P / (root * d_plus)
         br_over_rho += s * P_over_root3
@@ -180,8 +181,10 @@ def _magnet_table(epm_axis, epm_moment, radius, length):
     shared by many points are worked out once, not once per point.
     """
     n_a, n_b, m = epm_moment.shape
-    shared_a = epm_axis.strides[0] == 0 and epm_moment.strides[0] == 0 and radius.strides[0] == 0 and length.strides[0] == 0
-    shared_b = epm_axis.strides[1] == 0 and epm_moment.strides[1] == 0 and radius.strides[1] == 0 and length.strides[1] == 0
+    shared_a = (epm_axis.strides[0] == 0 and epm_moment.strides[0] == 0 and radius.strides[0] == 0
+                and length.strides[0] == 0)
+    shared_b = (epm_axis.strides[1] == 0 and epm_moment.strides[1] == 0 and radius.strides[1] == 0
+                and length.strides[1] == 0)
     table = np.empty((1 if shared_a else n_a, 1 if shared_b else n_b, m, 7))
     for a in range(table.shape[0]):
         for b in range(table.shape[1]):
@@ -204,8 +207,8 @@ def _field_kernel(position, epm_position, epm_axis, epm_moment, radius, length, 
 
     position (A, B, 3) m; epm_position, epm_axis (A, B, m, 3); epm_moment, radius, length
     (A, B, m); any strides, so broadcast inputs need no copies. Returns field (A, B, 3) T,
-    gradient (A, B, 3, 3) T/m (or (0, 0, 3, 3), not computed, unless ``with_gradient``; the
-    field is the same to the bit either way), inside (A, B) bool (the point is inside or on at least one
+    gradient (A, B, 3, 3) T/m (unless ``with_gradient``: (0, 0, 3, 3), not computed, and the
+    field the same to the bit), inside (A, B) bool (the point is inside or on at least one
     magnet: its sums lack those magnets), the first inside pair as (count of inside pairs,
     ρ, z, h in radii), and a status code (_OK, _ZERO_AXIS, _NON_FINITE).
     """
@@ -292,7 +295,8 @@ def summed_cylinder_field_world(position, epm_position, epm_axis, epm_moment, ra
     return _summed_field(position, epm_position, epm_axis, epm_moment, *_check_geometry(radius, length))
 
 
-def _summed_field(position, epm_position, epm_axis, epm_moment, radius, length, inside="raise", with_gradient=True):
+def _summed_field(position, epm_position, epm_axis, epm_moment, radius, length, inside="raise",
+                  with_gradient=True):
     """``summed_cylinder_field_world`` with radius and length already checked; ``inside`` as in
     ``CylinderField``. Without ``with_gradient`` returns the field alone, not computing the gradient."""
     position = np.asarray(position, dtype=float)
