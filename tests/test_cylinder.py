@@ -22,7 +22,7 @@ from factors import (
     summed_cylinder_field_world,
     summed_field_world,
 )
-from factors.cylinder import SURFACE_MARGIN, _cel_channels
+from factors.cylinder import SURFACE_MARGIN, _cel, _cel_channels, _cel_pair
 from factors.gtsam_factors import field_factor, field_norm_factor, noise_model, stacked_block_factor
 from pose_derivatives import numerical_jacobian
 
@@ -86,6 +86,13 @@ def test_cel_matches_carlson_integrals_down_to_the_surface_margin():
     np.testing.assert_allclose(Q, Q_ref, rtol=4e-15)
     np.testing.assert_allclose(G, G_ref, rtol=5e-14)  # scipy's R_J itself is good to ~2e-14 at kc << |γ|
     assert steps[kc == 1.0].max() == 1 and steps.max() <= 8
+
+
+def test_a_magnets_two_ends_in_step_give_each_ends_cel_bit_for_bit(rng):
+    """The kernel runs the two ends' cel interleaved, each stopping at its own step count."""
+    kc = np.geomspace(0.5 * SURFACE_MARGIN, 1.0, 40)
+    for top, bottom, q in zip(kc, rng.permutation(kc), rng.uniform(0.0, 1.0, kc.size)):
+        assert _cel_pair(top, bottom, q) == (_cel(top, q)[:3], _cel(bottom, q)[:3])
 
 
 def test_matches_magpylib_over_the_workspace(rng):
