@@ -27,9 +27,10 @@ so loses about log10((r/R)³) digits far away (against 50-digit arithmetic on th
 ``InsideMagnetError``.
 
 Implementation: one numba kernel (compiled on first use, cached on disk) loops over the
-(point, EPM) pairs, each cel running its own cel_steps(kc); numpy only broadcasts the
-inputs before it (as views: EPM states shared by many points are not copied) and Python
-raises the errors after it.
+(point, EPM) pairs, each cel stopping at its own kc's step count (a magnet's two ends in
+step); numpy only broadcasts the inputs before it (as views: EPM states shared by many
+points are not copied, and the kernel works out their constants once) and Python raises
+the errors after it.
 """
 
 import math
@@ -54,145 +55,206 @@ class InsideMagnetError(SingularFieldError):
 
 
 @numba.njit(cache=True)
-def cel_steps(kc):
-    """Number of Bulirsch steps that bring cel(kc, p, a, b) to double precision at this kc.
-
-    The AGM gap shrinks faster for larger kc: 1 step at kc = 1, 4-5 in the rig's workspace,
-    8 at kc = 1e-9 (outside SURFACE_MARGIN, kc > 4e-10: kc is about half the distance to the
-    edge ring). A non-finite kc gives 1.
-    """
-    em, qc, e = 1.0, kc, kc
-    steps = 1
-    while abs(em - qc) > em * CEL_TOLERANCE:
-        em += qc
-        qc = 2.0 * math.sqrt(e)
-        e = qc * em
-        steps += 1
-    return steps
+def _cel_start(kc, q2):
+    """Bulirsch's cel (1969) after its first step, done analytically: the state that ``_cel_step``
+    advances, (more steps?, em, qc, e, the P and Q channels' shared p, a_P, b_P, a_Q, b_Q, a_G,
+    b_G, p_G, steps taken), for one kc and q2 = q² (see ``_cel``)."""
+    em = 1.0 + kc
+    qc = 2.0 * math.sqrt(kc)
+    more = abs(1.0 - kc) > CEL_TOLERANCE  # the first step's test, on the AGM's start (1, kc)
+    return more, em, qc, qc * em, em, 0.0, -2.0 / em, 1.0, 2.0 * kc, 1.0, 2.0, kc + q2, 1
 
 
 @numba.njit(cache=True)
-def _cel(kc, q):
-    """P = cel(kc, 1, 1, −1)/k², Q = cel(kc, 1, 1, 0) and G = q·cel(kc, q², 0, 1) at one kc and q ≥ 0.
-
-    Bulirsch's iteration (1969) on three (a, b, p) channels sharing kc, cel_steps(kc) steps.
-    After the analytic first step the P channel is divided by k² = 1 − kc² and the G
-    channel's a and p are multiplied by q, so neither cancels nor divides by zero (q = 0
-    gives π/(2 kc)).
-    """
-    em = 1.0 + kc
-    qc = 2.0 * math.sqrt(kc)
-    e = qc * em
-    q2 = q * q
-    a_p, b_p, p_p = 0.0, -2.0 / em, em
-    a_q, b_q, p_q = 1.0, 2.0 * kc, em
-    a_g, b_g, p_g = 1.0, 2.0, kc + q2
-    for _ in range(cel_steps(kc) - 1):
-        ratio = e / p_p
-        a_p, b_p, p_p = a_p + b_p / p_p, 2.0 * (b_p + a_p * ratio), p_p + ratio
-        ratio = e / p_q
-        a_q, b_q, p_q = a_q + b_q / p_q, 2.0 * (b_q + a_q * ratio), p_q + ratio
-        ratio = e / p_g
-        a_g, b_g, p_g = a_g + q2 * b_g / p_g, 2.0 * (b_g + a_g * ratio), p_g + q2 * ratio
-        em += qc
+def _cel_step(state, q2):
+    """One more Bulirsch step of the three channels and their shared AGM of (1, kc); it is the last
+    one (more = False) if the AGM's relative gap before it was below CEL_TOLERANCE."""
+    _, em, qc, e, p, a_p, b_p, a_q, b_q, a_g, b_g, p_g, steps = state
+    ratio = e / p
+    a_p, b_p = a_p + b_p / p, 2.0 * (b_p + a_p * ratio)
+    a_q, b_q = a_q + b_q / p, 2.0 * (b_q + a_q * ratio)
+    p += ratio
+    ratio = e / p_g
+    a_g, b_g, p_g = a_g + q2 * b_g / p_g, 2.0 * (b_g + a_g * ratio), p_g + q2 * ratio
+    more = abs(em - qc) > em * CEL_TOLERANCE
+    em += qc
+    if more:
         qc = 2.0 * math.sqrt(e)
         e = qc * em
+    return more, em, qc, e, p, a_p, b_p, a_q, b_q, a_g, b_g, p_g, steps + 1
+
+
+@numba.njit(cache=True)
+def _cel_values(state, q):
+    """P, Q and G from the state of the last step."""
+    _, em, _, _, p, a_p, b_p, a_q, b_q, a_g, b_g, p_g, _ = state
     half_pi = 0.5 * math.pi
-    return (half_pi * (b_p + a_p * em) / (em * (em + p_p)),
-            half_pi * (b_q + a_q * em) / (em * (em + p_q)),
+    pq_denominator = em * (em + p)
+    return (half_pi * (b_p + a_p * em) / pq_denominator, half_pi * (b_q + a_q * em) / pq_denominator,
             half_pi * (q * b_g + a_g * em) / (em * (q * em + p_g)))
 
 
 @numba.njit(cache=True)
-def _cel_channels(kc, q):
-    """P, Q and G of ``_cel`` over flat arrays kc and q (three flat arrays)."""
-    P, Q, G = np.empty(kc.size), np.empty(kc.size), np.empty(kc.size)
-    for i in range(kc.size):
-        P[i], Q[i], G[i] = _cel(kc[i], q[i])
-    return P, Q, G
+def _cel(kc, q):
+    """P = cel(kc, 1, 1, −1)/k², Q = cel(kc, 1, 1, 0) and G = q·cel(kc, q², 0, 1) at one kc and q ≥ 0,
+    and the number of Bulirsch steps taken.
+
+    Bulirsch's iteration (1969) on three (a, b, p) channels sharing kc and its AGM of (1, kc),
+    stopped by his test: the step after which the AGM's relative gap was below CEL_TOLERANCE
+    is the last. That is 1 step at kc = 1, 4-5 in the rig's workspace, 8 at kc = 1e-9
+    (outside SURFACE_MARGIN, kc > 4e-10: kc is about half the distance to the edge ring).
+    After the analytic first step the P channel is divided by k² = 1 − kc² and the G
+    channel's a and p are multiplied by q, so neither cancels nor divides by zero (q = 0
+    gives π/(2 kc)). P and Q (p = 1 in both) share their p. A non-finite kc takes 1 step.
+    """
+    q2 = q * q
+    state = _cel_start(kc, q2)
+    while state[0]:
+        state = _cel_step(state, q2)
+    return _cel_values(state, q) + (state[-1],)
 
 
 @numba.njit(cache=True)
-def _axial_field(rho, z, h):
+def _cel_pair(kc_top, kc_bottom, q):
+    """P, Q and G of ``_cel`` at two kc sharing q (a magnet's two ends), bit for bit, their steps
+    interleaved so that the two chains of dependent divisions and square roots overlap."""
+    q2 = q * q
+    top, bottom = _cel_start(kc_top, q2), _cel_start(kc_bottom, q2)
+    while top[0] or bottom[0]:
+        if top[0]:
+            top = _cel_step(top, q2)
+        if bottom[0]:
+            bottom = _cel_step(bottom, q2)
+    return _cel_values(top, q), _cel_values(bottom, q)
+
+
+@numba.njit(cache=True)
+def _cel_channels(kc, q):
+    """P, Q, G and the step count of ``_cel`` over flat arrays kc and q (four flat arrays)."""
+    P, Q, G = np.empty(kc.size), np.empty(kc.size), np.empty(kc.size)
+    steps = np.empty(kc.size, dtype=np.int64)
+    for i in range(kc.size):
+        P[i], Q[i], G[i], steps[i] = _cel(kc[i], q[i])
+    return P, Q, G, steps
+
+
+@numba.njit(cache=True)
+def _end(rho, zeta):
+    """One end's ζ, D = (1 + ρ)² + ζ², D' = (1 − ρ)² + ζ², √D and kc = √(D'/D) (lengths in radii)."""
+    zeta2 = zeta * zeta
+    d_plus = (1.0 + rho) ** 2 + zeta2
+    d_minus = (1.0 - rho) ** 2 + zeta2
+    root = math.sqrt(d_plus)
+    return zeta, d_plus, d_minus, root, math.sqrt(d_minus) / root
+
+
+@numba.njit(cache=True)
+def _axial_field(rho, z, h, with_gradient):
     """B_ρ/ρ, B_z, ∂_z B_ρ, ∂_z B_z at one ρ ≥ 0 and z (radii; h the half-length in radii),
-    in units J and J/R, and whether cel met a non-finite kc."""
+    in units J and J/R (the last two 0 unless ``with_gradient``), and whether cel met a
+    non-finite kc."""
     gamma = (1.0 - rho) / (1.0 + rho)
     signed_gamma = (1.0 - gamma) * (1.0 if gamma > 0.0 else (-1.0 if gamma < 0.0 else 0.0))
+    top, bottom = _end(rho, z + h), _end(rho, z - h)
+    cel_top, cel_bottom = _cel_pair(top[4], bottom[4], abs(gamma))
     br_over_rho = bz = dz_br = dz_bz = 0.0
-    finite = True
-    for zeta, s in ((z + h, 1.0), (z - h, -1.0)):  # the two ends, Σ s f
-        zeta2 = zeta * zeta
-        d_plus = (1.0 + rho) ** 2 + zeta2
-        d_minus = (1.0 - rho) ** 2 + zeta2
-        root = math.sqrt(d_plus)
-        kc = math.sqrt(d_minus) / root
-        finite = finite and math.isfinite(kc)
-        P, Q, G = _cel(kc, abs(gamma))
+    ends = ((top, cel_top, 1.0), (bottom, cel_bottom, -1.0))
+    for (zeta, d_plus, d_minus, root, _), (P, Q, G), s in ends:  # Σ s f
         S = Q - (4.0 * rho / d_plus) * P
         P_over_root3 = P / (root * d_plus)
-        Q_over_d_minus = Q / d_minus
         br_over_rho += s * P_over_root3
         bz += s * zeta * (Q + S + signed_gamma * G) / root
-        dz_br += s * zeta * (P_over_root3 / d_plus + Q_over_d_minus / (root * d_plus))
-        dz_bz += s * ((1.0 - rho) * Q_over_d_minus + (1.0 + rho) * S / d_plus) / root
+        if with_gradient:
+            Q_over_d_minus = Q / d_minus
+            dz_br += s * zeta * (P_over_root3 / d_plus + Q_over_d_minus / (root * d_plus))
+            dz_bz += s * ((1.0 - rho) * Q_over_d_minus + (1.0 + rho) * S / d_plus) / root
     return ((4.0 / math.pi) * br_over_rho, bz / (math.pi * (1.0 + rho)), (4.0 / math.pi) * rho * dz_br,
-            dz_bz / math.pi, finite)
+            dz_bz / math.pi, math.isfinite(top[4]) and math.isfinite(bottom[4]))
 
 
 @numba.njit(cache=True)
-def _field_kernel(position, epm_position, epm_axis, epm_moment, radius, length):
+def _magnet_table(epm_axis, epm_moment, radius, length):
+    """Per magnet: unit axis, R (m), h = L/(2R) (radii), J = μ0 m / (π R² L) (T) and J/R (T/m), as
+    (A or 1, B or 1, m, 7), and whether every axis is non-zero (arguments as ``_field_kernel``).
+
+    A batch axis along which all four inputs are broadcast (stride 0) has length 1: magnets
+    shared by many points are worked out once, not once per point.
+    """
+    n_a, n_b, m = epm_moment.shape
+    shared_a = (epm_axis.strides[0] == 0 and epm_moment.strides[0] == 0 and radius.strides[0] == 0
+                and length.strides[0] == 0)
+    shared_b = (epm_axis.strides[1] == 0 and epm_moment.strides[1] == 0 and radius.strides[1] == 0
+                and length.strides[1] == 0)
+    table = np.empty((1 if shared_a else n_a, 1 if shared_b else n_b, m, 7))
+    for a in range(table.shape[0]):
+        for b in range(table.shape[1]):
+            for j in range(m):
+                axis_norm = math.sqrt(epm_axis[a, b, j, 0] ** 2 + epm_axis[a, b, j, 1] ** 2 + epm_axis[a, b, j, 2] ** 2)
+                if axis_norm == 0.0:
+                    return table, False
+                t, R, L = table[a, b, j], radius[a, b, j], length[a, b, j]
+                for k in range(3):
+                    t[k] = epm_axis[a, b, j, k] / axis_norm
+                t[3], t[4] = R, 0.5 * L / R
+                t[5] = (4.0 * MU0_OVER_4PI) * epm_moment[a, b, j] * axis_norm / (R * R * L)  # a non-unit axis scales m
+                t[6] = t[5] / R
+    return table, True
+
+
+@numba.njit(cache=True)
+def _field_kernel(position, epm_position, epm_axis, epm_moment, radius, length, with_gradient=True):
     """Summed field and gradient of (point, EPM) pairs over a 2-D batch (A, B), skipping pairs inside a magnet.
 
     position (A, B, 3) m; epm_position, epm_axis (A, B, m, 3); epm_moment, radius, length
     (A, B, m); any strides, so broadcast inputs need no copies. Returns field (A, B, 3) T,
-    gradient (A, B, 3, 3) T/m, inside (A, B) bool (the point is inside or on at least one
+    gradient (A, B, 3, 3) T/m (unless ``with_gradient``: (0, 0, 3, 3), not computed, and the
+    field the same to the bit), inside (A, B) bool (the point is inside or on at least one
     magnet: its sums lack those magnets), the first inside pair as (count of inside pairs,
     ρ, z, h in radii), and a status code (_OK, _ZERO_AXIS, _NON_FINITE).
     """
     n_a, n_b, m = epm_moment.shape
     field = np.zeros((n_a, n_b, 3))
-    gradient = np.zeros((n_a, n_b, 3, 3))
+    gradient = np.zeros((n_a, n_b, 3, 3) if with_gradient else (0, 0, 3, 3))
     inside = np.zeros((n_a, n_b), dtype=np.bool_)
     first_inside = np.zeros(4)
     status = _OK
-    r, axis, w, u = np.empty(3), np.empty(3), np.empty(3), np.zeros((3, 3))
+    table, axes_ok = _magnet_table(epm_axis, epm_moment, radius, length)
+    if not axes_ok:
+        return field, gradient, inside, first_inside, _ZERO_AXIS
+    a_step, b_step = int(table.shape[0] > 1), int(table.shape[1] > 1)  # 0: that axis of the table is shared
+    r, w, u = np.empty(3), np.empty(3), np.zeros((3, 3))
     for i in range(n_a * n_b):
         a, b = divmod(i, n_b)
         u[:] = 0.0
         trace_part = 0.0
         for j in range(m):
-            axis_norm = math.sqrt(epm_axis[a, b, j, 0] ** 2 + epm_axis[a, b, j, 1] ** 2 + epm_axis[a, b, j, 2] ** 2)
-            if axis_norm == 0.0:
-                return field, gradient, inside, first_inside, _ZERO_AXIS
-            R = radius[a, b, j]
+            magnet = table[a * a_step, b * b_step, j]
+            axis, R, h, polarization, scale = magnet[:3], magnet[3], magnet[4], magnet[5], magnet[6]
             z = 0.0
             for k in range(3):
                 r[k] = (position[a, b, k] - epm_position[a, b, j, k]) / R
-                axis[k] = epm_axis[a, b, j, k] / axis_norm
                 z += r[k] * axis[k]
             rho2 = 0.0
             for k in range(3):
                 w[k] = r[k] - z * axis[k]  # the ρ vector (radii), made ρ̂ below
                 rho2 += w[k] * w[k]
             rho = math.sqrt(rho2)
-            h = 0.5 * length[a, b, j] / R
             if rho <= 1.0 + SURFACE_MARGIN and abs(z) <= h + SURFACE_MARGIN:
                 if first_inside[0] == 0.0:
                     first_inside[1], first_inside[2], first_inside[3] = rho, z, h
                 first_inside[0] += 1.0
                 inside[a, b] = True
                 continue
-            br_over_rho, bz, dz_br, dz_bz, finite = _axial_field(rho, z, h)
+            br_over_rho, bz, dz_br, dz_bz, finite = _axial_field(rho, z, h, with_gradient)
             if not finite:
                 status = _NON_FINITE
-            # J = μ0 m / (π R² L) in T, and J / R for the gradient.
-            polarization = (4.0 * MU0_OVER_4PI) * epm_moment[a, b, j] * axis_norm / (R * R * length[a, b, j])
             for k in range(3):
                 field[a, b, k] += polarization * (br_over_rho * w[k] + bz * axis[k])
+            if not with_gradient:
+                continue
             # dB/dp = (J/R) [B_ρ/ρ I + (∂zBz − B_ρ/ρ) a aᵀ + (∂ρBρ − B_ρ/ρ) w wᵀ + ∂zBρ (w aᵀ + a wᵀ)],
             # w = ρ̂, ∂ρBρ = −∂zBz − B_ρ/ρ; summed as U + Uᵀ + c I with
             # U = a (½α a + ∂zBρ w)ᵀ + w (½β w)ᵀ, exactly symmetric.
-            scale = polarization / R
             inv_rho = 1.0 / max(rho, 1e-300)  # w = ρ̂, or a vector no longer than 1 on the axis
             for k in range(3):
                 w[k] *= inv_rho
@@ -203,6 +265,8 @@ def _field_kernel(position, epm_position, epm_axis, epm_moment, radius, length):
                 for l in range(3):
                     u[k, l] += axis[k] * (half_alpha * axis[l] + along * w[l]) + w[k] * half_beta * w[l]
             trace_part += scale * br_over_rho
+        if not with_gradient:
+            continue
         for k in range(3):
             for l in range(3):
                 gradient[a, b, k, l] = u[k, l] + u[l, k]
@@ -231,9 +295,10 @@ def summed_cylinder_field_world(position, epm_position, epm_axis, epm_moment, ra
     return _summed_field(position, epm_position, epm_axis, epm_moment, *_check_geometry(radius, length))
 
 
-def _summed_field(position, epm_position, epm_axis, epm_moment, radius, length, inside="raise"):
+def _summed_field(position, epm_position, epm_axis, epm_moment, radius, length, inside="raise",
+                  with_gradient=True):
     """``summed_cylinder_field_world`` with radius and length already checked; ``inside`` as in
-    ``CylinderField``."""
+    ``CylinderField``. Without ``with_gradient`` returns the field alone, not computing the gradient."""
     position = np.asarray(position, dtype=float)
     epm_position = np.asarray(epm_position, dtype=float)
     epm_axis = np.asarray(epm_axis, dtype=float)
@@ -258,7 +323,8 @@ def _summed_field(position, epm_position, epm_axis, epm_moment, radius, length, 
     batch_epm_position, batch_axis = view(epm_position, shape + (3,)), view(epm_axis, shape + (3,))
     batch_moment = view(epm_moment, shape)
     field, gradient, inside_point, first_inside, status = _field_kernel(
-        batch_position, batch_epm_position, batch_axis, batch_moment, view(radius, shape), view(length, shape))
+        batch_position, batch_epm_position, batch_axis, batch_moment, view(radius, shape), view(length, shape),
+        with_gradient)
     if status == _ZERO_AXIS:
         raise ValueError("an EPM magnetisation axis is the zero vector")
     if first_inside[0] and inside == "raise":
@@ -271,10 +337,13 @@ def _summed_field(position, epm_position, epm_axis, epm_moment, radius, length, 
     if status == _NON_FINITE:
         raise ValueError("field requested at a non-finite position")
     if first_inside[0]:
-        field[inside_point], gradient[inside_point] = summed_field_world(
-            batch_position[inside_point], batch_epm_position[inside_point], batch_axis[inside_point],
-            batch_moment[inside_point])
-    return field.reshape(batch + (3,)), gradient.reshape(batch + (3, 3))
+        stand_in = summed_field_world(batch_position[inside_point], batch_epm_position[inside_point],
+                                      batch_axis[inside_point], batch_moment[inside_point])
+        field[inside_point] = stand_in[0]
+        if with_gradient:
+            gradient[inside_point] = stand_in[1]
+    field = field.reshape(batch + (3,))
+    return (field, gradient.reshape(batch + (3, 3))) if with_gradient else field
 
 
 @dataclass(frozen=True)
@@ -302,3 +371,9 @@ class CylinderField:
 
     def __call__(self, position, epm_position, epm_axis, epm_moment):
         return _summed_field(position, epm_position, epm_axis, epm_moment, *self._checked, inside=self.inside)
+
+    def field(self, position, epm_position, epm_axis, epm_moment):
+        """The field alone (..., 3) T, world frame: the call's first output to the bit, without the
+        gradient's work (for simulators, which read the field only)."""
+        return _summed_field(position, epm_position, epm_axis, epm_moment, *self._checked, inside=self.inside,
+                             with_gradient=False)

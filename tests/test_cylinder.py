@@ -22,7 +22,7 @@ from factors import (
     summed_cylinder_field_world,
     summed_field_world,
 )
-from factors.cylinder import SURFACE_MARGIN, _cel_channels, cel_steps
+from factors.cylinder import SURFACE_MARGIN, _cel, _cel_channels, _cel_pair
 from factors.gtsam_factors import field_factor, field_norm_factor, noise_model, stacked_block_factor
 from pose_derivatives import numerical_jacobian
 
@@ -76,7 +76,7 @@ def test_cel_matches_carlson_integrals_down_to_the_surface_margin():
     """P, Q and G of every (kc, |γ|) the model can meet, with the bounded step count, to double precision."""
     kc = np.repeat(np.geomspace(0.5 * SURFACE_MARGIN, 1.0, 80), 5)
     q = np.tile([0.0, 1e-12, 1e-3, 0.4, 1.0], 80)
-    P, Q, G = _cel_channels(kc, q)
+    P, Q, G, steps = _cel_channels(kc, q)
     m = 1.0 - kc**2
     Q_ref = kc**2 * special.elliprd(0.0, 1.0, kc**2) / 3.0
     S_ref = special.elliprd(0.0, kc**2, 1.0) / 3.0
@@ -85,7 +85,14 @@ def test_cel_matches_carlson_integrals_down_to_the_surface_margin():
     np.testing.assert_allclose(P, P_ref, rtol=4e-15)
     np.testing.assert_allclose(Q, Q_ref, rtol=4e-15)
     np.testing.assert_allclose(G, G_ref, rtol=5e-14)  # scipy's R_J itself is good to ~2e-14 at kc << |γ|
-    assert cel_steps(1.0) == 1 and cel_steps(0.5 * SURFACE_MARGIN) <= 8
+    assert steps[kc == 1.0].max() == 1 and steps.max() <= 8
+
+
+def test_a_magnets_two_ends_in_step_give_each_ends_cel_bit_for_bit(rng):
+    """The kernel runs the two ends' cel interleaved, each stopping at its own step count."""
+    kc = np.geomspace(0.5 * SURFACE_MARGIN, 1.0, 40)
+    for top, bottom, q in zip(kc, rng.permutation(kc), rng.uniform(0.0, 1.0, kc.size)):
+        assert _cel_pair(top, bottom, q) == (_cel(top, q)[:3], _cel(bottom, q)[:3])
 
 
 def test_matches_magpylib_over_the_workspace(rng):
@@ -242,6 +249,10 @@ def test_bad_inputs_are_refused_with_a_reason():
         CYLINDER(np.array([np.nan, 0, 0]), centre, axis, moment)
     with pytest.raises(ValueError, match="zero vector"):
         CYLINDER(np.zeros(3), centre, np.zeros((1, 3)), moment)
+    axes = np.tile(axis, (3, 1, 1))
+    axes[2] = 0.0  # the last of 3 configurations, shared by 5000 points (as broadcast views)
+    with pytest.raises(ValueError, match="zero vector"):
+        CYLINDER(np.zeros((5000, 1, 3)), centre, axes, moment)
     for radius, length in ((0.0, 0.1), (0.05, -1.0), (np.inf, 0.1)):
         with pytest.raises(ValueError, match="positive and finite"):
             CylinderField(radius, length)
@@ -349,7 +360,7 @@ def reference_field(position, epm_position, epm_axis, epm_moment, radius, length
     ones = np.ones_like(kcf)
     qs, a = [ones, ones, q], [0 * ones, ones, ones]
     b, p = [-2 / em, 2 * kcf, 2 * ones], [em, em, kcf + q**2]
-    for _ in range(cel_steps(kcf.min()) - 1):
+    for _ in range(_cel_channels(kcf.min(keepdims=True), np.zeros(1))[3][0] - 1):
         for c in range(3):
             ratio = e / p[c]
             a[c], b[c], p[c] = a[c] + qs[c] ** 2 * b[c] / p[c], 2 * (b[c] + a[c] * ratio), p[c] + qs[c] ** 2 * ratio
@@ -429,3 +440,20 @@ def test_broadcast_inputs_give_the_per_point_answer_bit_for_bit():
             np.testing.assert_array_equal(gradient[p, k], one_gradient)
             np.testing.assert_array_equal(deep_field[p, :, k], np.broadcast_to(one_field, (3, 3)))
             np.testing.assert_array_equal(deep_gradient[p, :, k], np.broadcast_to(one_gradient, (3, 3, 3)))
+
+
+def test_the_field_alone_is_the_full_calls_field_bit_for_bit(rng):
+    """``CylinderField.field`` skips the gradient's work, not a bit of the field: broadcast views,
+    copies, non-unit axes, and a point inside a magnet (refused, or given the dipole's field)."""
+    points = rng.uniform(-0.1, 0.1, size=(2000, 1, 3))
+    centres = rng.uniform(0.2, 0.3, size=(5, 2, 3)) * rng.choice([-1.0, 1.0], size=(5, 2, 3))
+    axes = random_axes(rng, (5, 2)) * rng.uniform(0.5, 2.0, size=(5, 2, 1))
+    moments = [MOMENT, 0.5 * MOMENT]
+    points[7, 0] = centres[3, 1] + 0.01 * random_axes(rng, ())  # inside the second magnet of configuration 3
+    model = CylinderField(RADIUS, LENGTH, inside="dipole")
+    for some in (points, points[:9]):  # views, copies
+        field = model.field(some, centres, axes, moments)
+        assert field.shape == some.shape[:1] + (5, 3)
+        np.testing.assert_array_equal(field, model(some, centres, axes, moments)[0])
+    with pytest.raises(InsideMagnetError):
+        CYLINDER.field(points, centres, axes, moments)
