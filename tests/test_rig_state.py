@@ -59,8 +59,8 @@ def test_a_moving_sensor_teaches_the_smoother_its_hall_misalignment_and_the_key_
     prior assumes too. Turning, the sensor shows the Hall axes' misalignment (a rotation of the
     readings that its own orientation, held by the gyro and the accelerometer, does not make):
     the graph's estimate of it lands within 3 σ of the truth, σ well below the prior's."""
-    recording = simulate(SimulationSpec(seconds=20.0, seed=4, motion=MotionSpec("move", speed=0.01, turn=np.radians(20)),
-                                        errors="realistic", field_model="cylinder"))
+    motion = MotionSpec("move", speed=0.01, turn=np.radians(20))
+    recording = simulate(SimulationSpec(seconds=20.0, seed=4, motion=motion, errors="realistic", field_model="cylinder"))
     smoother = FixedLagLocalizer(rig, recording.epm_moment, settings=SmootherSettings(motion_model="imu"))
     estimates = [e for s in recording.samples() if (e := smoother.push(s)) is not None]
     assert estimates[-1].quality == "ok" and smoother.fixes == 1

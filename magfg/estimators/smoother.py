@@ -12,8 +12,8 @@ samples carry gyro readings. A block the IMU says was at rest (``motion.RestDete
 sensor's information accumulates over the lag and beyond it (marginalized, not forgotten). Its
 orientation stays the gyro's: before the gyro bias is known the rest test cannot tell a slow
 turn (0.4 °/s) from the bias, and a between factor holding the orientation too made the bias
-key absorb the turn, which then drifted the heading by degrees and the track by centimetres. Samples are
-pushed one at a time; when a block completes, the smoother is updated and the estimate
+key absorb the turn, which then drifted the heading by degrees and the track by up to 14 mm.
+Samples are pushed one at a time; when a block completes, the smoother is updated and the estimate
 of the newest key with its marginal covariance is returned — the real-time answer.
 
 No prior pose is needed: until the first fix, blocks are collected and the
@@ -32,13 +32,13 @@ block's χ² at the estimate, and the marginal information (inverse covariance) 
 covariance includes what the rig's unknown errors leave uncertain: with a motion model, a graph
 estimates them as one key (``magfg.estimators.rig_state``, ``estimate_rig_errors``); the random
 walk adds the bias they cause over the lag (``rig_error_covariance``).
+A key whose own block kept no field reading (all saturated or rejected as outliers) is
+carried by the motion prior alone: ``no_data`` or ``outlier_rejected``, never ``ok``.
 
 A young graph starts from the search's pose, which may be degrees off. One Gauss–Newton step per
 block then left it converging over seconds while its marginal already claimed millimetres, so
 while a graph holds at most ``young_blocks`` blocks each update is followed by ``young_iterations``
 updates without new data.
-A key whose own block kept no field reading (all saturated or rejected as outliers) is
-carried by the motion prior alone: ``no_data`` or ``outlier_rejected``, never ``ok``.
 
 With ``SmootherSettings(self_calibrate=True)`` every block key also gets the rig's Hall offset
 and EPM moment scales as slowly varying keys (``magfg.estimators.self_calibration``), and
@@ -93,8 +93,8 @@ class SmootherSettings:
     acceleration_density: float = 0.005  # m/s²/√s: the constant-velocity model's velocity random walk
     start_velocity_sigma: float = 0.05  # m/s: prior on the first velocity key of a graph (the robot's max speed)
     rest_velocity_sigma: float = 1e-4  # m/s: the zero-velocity prior of a block at rest
-    rest_process_noise_scale: float = REST_PROCESS_NOISE_SCALE  # × the random walk's position variance between two keys at rest
-    estimate_rig_errors: bool = True  # with a motion model, not self-calibrating: the rig's fixed errors as a key (rig_state)
+    rest_process_noise_scale: float = REST_PROCESS_NOISE_SCALE  # × the position's random-walk variance at rest
+    estimate_rig_errors: bool = True  # motion model, no self-calibration: the rig's fixed errors as a key (rig_state)
     young_blocks: int = 10  # a graph of at most this many blocks is iterated at each update ...
     young_iterations: int = 5  # ... this many extra times (module docstring)
 
@@ -305,8 +305,8 @@ class FixedLagLocalizer:
         rotation, position = self._last_pose.rotation().matrix(), np.asarray(self._last_pose.translation())
         if self._rig_key is None:  # the rig errors are no key of this graph: add the bias they cause
             self._recent = [(t, terms) for t, terms in self._recent if t > self._last_t - self.settings.lag]
-            self._recent += [(b.t, rig_error_terms(self.noise, rotation, position, b, self.epm_moment, self.rig.up_world))
-                             for b in blocks]
+            self._recent += [(b.t, rig_error_terms(self.noise, rotation, position, b, self.epm_moment,
+                                                   self.rig.up_world)) for b in blocks]
             covariance = covariance + rig_error_covariance(self.noise,
                                                            *map(sum, zip(*(terms for _, terms in self._recent))))
         newest = blocks[-1]
