@@ -25,7 +25,7 @@ ITEMS = 2 * len(KINDS)
 # gyro (confidently wrong poses), sign-flipped fields where a search with twice today's budget found
 # confidently wrong "fixes".
 REGRESSIONS = ((1402, "smoother"), (947, "batch"), (1139, "smoother"), (1283, "batch"), (1883, "batch"), (65, "smoother"),
-               (1025, "smoother"))
+               (1025, "smoother"), (275, "smoother"), (1883, "smoother"))
 TIMEOUT = 300.0  # s per run; a normal run takes about a second, so only a real hang reaches it
 
 

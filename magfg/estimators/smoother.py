@@ -29,16 +29,23 @@ good pose first.
 
 Every estimate is judged before it is returned (``magfg.estimators.quality``): its own
 block's χ² at the estimate, and the marginal information (inverse covariance) of the key, whose
-covariance includes what the rig's unknown errors leave uncertain: with a motion model, a graph
-estimates them as one key (``magfg.estimators.rig_state``, ``estimate_rig_errors``); the random
-walk adds the bias they cause over the lag (``rig_error_covariance``).
+covariance includes what the rig's unknown errors leave uncertain: with the IMU, a graph
+estimates them as one key (``magfg.estimators.rig_state``, ``estimate_rig_errors``); the other
+motion models add the bias they cause over the lag (``rig_error_covariance``).
 A key whose own block kept no field reading (all saturated or rejected as outliers) is
 carried by the motion prior alone: ``no_data`` or ``outlier_rejected``, never ``ok``.
 
 A young graph starts from the search's pose, which may be degrees off. One Gauss–Newton step per
 block then left it converging over seconds while its marginal already claimed millimetres, so
-while a graph holds at most ``young_blocks`` blocks each update is followed by ``young_iterations``
-updates without new data.
+while an IMU graph holds at most ``young_blocks`` blocks each update is followed by
+``young_iterations`` updates without new data.
+
+Both the rig-error key and the iterated young graph need the IMU. Without it, a young graph's
+pose is held by nothing but its own blocks and the start velocity's prior (the robot's top
+speed). Then, on data from an arm that was mis-registered for a second, the key and the
+iterations each let it settle on a pose 40 mm off at a σ of 1–3 mm, marked ok (hostile corpus
+items 275 and 1883, no gyro); without them, those estimates stayed a poor fit. With the IMU,
+such data contradict the chain instead.
 
 With ``SmootherSettings(self_calibrate=True)`` every block key also gets the rig's Hall offset
 and EPM moment scales as slowly varying keys (``magfg.estimators.self_calibration``), and
@@ -94,8 +101,8 @@ class SmootherSettings:
     start_velocity_sigma: float = 0.05  # m/s: prior on the first velocity key of a graph (the robot's max speed)
     rest_velocity_sigma: float = 1e-4  # m/s: the zero-velocity prior of a block at rest
     rest_process_noise_scale: float = REST_PROCESS_NOISE_SCALE  # × the position's random-walk variance at rest
-    estimate_rig_errors: bool = True  # motion model, no self-calibration: the rig's fixed errors as a key (rig_state)
-    young_blocks: int = 10  # a graph of at most this many blocks is iterated at each update ...
+    estimate_rig_errors: bool = True  # IMU, no self-calibration: the rig's fixed errors as a key (rig_state)
+    young_blocks: int = 10  # an IMU graph of at most this many blocks is iterated at each update ...
     young_iterations: int = 5  # ... this many extra times (module docstring)
 
 
@@ -417,7 +424,7 @@ class FixedLagLocalizer:
     def _rig_errors(self, block, index, pose):
         """(key, J_θ) of the graph's rig-error key for a moving block's factor near ``pose``, or None
         when this smoother does not estimate them; makes the key on first use."""
-        if not self.settings.estimate_rig_errors:
+        if not self.settings.estimate_rig_errors or self.motion_model != "imu":
             return None
         if self._rig_key is None:
             self._rig_key = RigErrorKey.for_budget(self.noise.rig_errors, len(self.epm_moment), index)
@@ -429,7 +436,7 @@ class FixedLagLocalizer:
         """Iterate the update of a young graph (module docstring): iSAM2 relinearizes what moved beyond
         its threshold and solves again. (Stopping once the newest pose settled measured worse: the
         velocity and bias keys settle later.)"""
-        if self._keys_in_graph <= self.settings.young_blocks:
+        if self.motion_model == "imu" and self._keys_in_graph <= self.settings.young_blocks:
             for _ in range(self.settings.young_iterations):
                 self._smoother.update(gtsam.NonlinearFactorGraph(), gtsam.Values(), {})
 
