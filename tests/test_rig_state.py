@@ -7,8 +7,10 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
+from magfg.calibration.rig_session import calibrate_rig
 from magfg.estimators.blocks import blocks_of
 from magfg.estimators.motion import in_block_offsets, moving_block_factor
+from magfg.estimators.online import Calibrated
 from magfg.estimators.rig_state import RigErrorKey, field_error_names, field_error_sigmas
 from magfg.estimators.smoother import FixedLagLocalizer, SmootherSettings
 from magfg.sim.sensor_motion import MotionSpec
@@ -75,3 +77,19 @@ def test_a_moving_sensor_teaches_the_smoother_its_hall_misalignment_and_the_key_
         value, sigma = state[f"hall_{axis}.misalignment"]
         assert sigma < 0.6 * prior
         assert abs(value - truth) < 3 * sigma
+
+
+def test_a_calibrated_rig_keeps_its_residual_as_noise_and_gets_no_key(rig):
+    """A rig calibrated from an 8-pose tracked session (as benchmarks/bench_rig_fidelity.py): no
+    rig-error key, and the smoother runs to the end. A key scaled to the calibration's small
+    residual made GTSAM's elimination indeterminate on this rig (IndeterminateLinearSystemException)."""
+    session = simulate(SimulationSpec(seconds=30.0, seed=100_001, errors="realistic", rig_seed=1,
+                                      motion=MotionSpec("poses", poses=8)), rig)
+    fitted = calibrate_rig([session], rig)
+    calibrated = rig.with_calibration(fitted.calibration, fitted.field_relative_error)
+    recording = simulate(SimulationSpec(seconds=70.0, seed=1, errors="realistic", rig_seed=1), rig)
+    smoother = Calibrated(FixedLagLocalizer(calibrated, recording.epm_moment), calibrated.calibration)
+    estimates = [e for s in recording.samples() if (e := smoother.push(s)) is not None]
+    assert smoother.rig_error_state() is None
+    last_ok = [e for e in estimates if e.quality == "ok"][-1]
+    assert np.linalg.norm(last_ok.position - recording.truth_position[-1]) < 0.5e-3

@@ -17,6 +17,13 @@ leaves out, and on the moving benchmark it measured better than the sensor noise
 gate then called most early blocks a poor fit. The errors' uncertainty is then in the pose's
 marginal covariance, so no consider covariance is added on top.
 
+Only for a rig without a ``[calibration]`` (``Rig.calibration``): a calibration removes the errors
+it can see, and what remains is its measured residual, white noise with the consider covariance
+as before. Estimating the budget scaled down to that residual gave the key a prior so much
+tighter than the data that GTSAM's elimination reported an indeterminate system (the simulated
+oracle's residual is 0). Neither with self-calibration, whose keys model the offset and moment
+scales as drifting.
+
 The key lives as long as its graph: every block renews its timestamp (``RigErrorKey.add``), so
 the fixed-lag smoother never marginalizes it. Its factors are linear in θ, so it is never
 relinearized (``RELINEARIZE_NEVER``).
