@@ -80,9 +80,10 @@ def test_a_moving_sensor_teaches_the_smoother_its_hall_misalignment_and_the_key_
 
 
 def test_a_calibrated_rig_keeps_its_residual_as_noise_and_gets_no_key(rig):
-    """A rig calibrated from an 8-pose tracked session (as benchmarks/bench_rig_fidelity.py): no
-    rig-error key, and the smoother runs to the end. A key scaled to the calibration's small
-    residual made GTSAM's elimination indeterminate on this rig (IndeterminateLinearSystemException)."""
+    """A rig calibrated from an 8-pose tracked session (as benchmarks/bench_rig_fidelity.py's rig 1):
+    no rig-error key, the calibration's residual stays noise, and the smoother ends on the truth. On
+    that benchmark's own run of this rig, a key scaled to the small residual made GTSAM's elimination
+    indeterminate (IndeterminateLinearSystemException)."""
     session = simulate(SimulationSpec(seconds=30.0, seed=100_001, errors="realistic", rig_seed=1,
                                       motion=MotionSpec("poses", poses=8)), rig)
     fitted = calibrate_rig([session], rig)
