@@ -101,7 +101,7 @@ class SmootherSettings:
     start_velocity_sigma: float = 0.05  # m/s: prior on the first velocity key of a graph (the robot's max speed)
     rest_velocity_sigma: float = 1e-4  # m/s: the zero-velocity prior of a block at rest
     rest_process_noise_scale: float = REST_PROCESS_NOISE_SCALE  # × the position's random-walk variance at rest
-    estimate_rig_errors: bool = True  # IMU, uncalibrated rig: the rig's fixed errors as a key (rig_state)
+    estimate_rig_errors: bool = True  # IMU, exact model, uncalibrated rig: the rig's errors as a key (rig_state)
     young_blocks: int = 10  # an IMU graph of at most this many blocks is iterated at each update ...
     young_iterations: int = 5  # ... this many extra times (module docstring)
 
@@ -424,7 +424,9 @@ class FixedLagLocalizer:
     def _rig_errors(self, block, index, pose):
         """(key, J_θ) of the graph's rig-error key for a moving block's factor near ``pose``, or None
         when this smoother does not estimate them; makes the key on first use."""
-        if not self.settings.estimate_rig_errors or self.motion_model != "imu" or self.rig.calibration is not None:
+        exact_model = self.rig.factor_graph.model_relative_error[self.rig.epm.field_model] == 0.0
+        if not (self.settings.estimate_rig_errors and self.motion_model == "imu" and exact_model
+                and self.rig.calibration is None):
             return None
         if self._rig_key is None:
             self._rig_key = RigErrorKey.for_budget(self.noise.rig_errors, len(self.epm_moment), index)
