@@ -18,16 +18,15 @@ gate then called most early blocks a poor fit. The errors' uncertainty is then i
 marginal covariance, so no consider covariance is added on top.
 
 Only with an exact field model (``[factor_graph] model_relative_error`` 0: the cylinder). The
-dipole's own error (1.4 %) is larger than the rig's and no rig error; the key then fitted it, and
-the dipole smoother measured worse with it (benchmarks/bench_rig_fidelity.py: converged 90 %
-against 100 %, median 1.24 against 1.03 mm).
+point dipole's own error (1.4 %) is larger than the rig's and is no rig error, which the key's
+linear term would absorb as if it were: with the key the dipole smoother's final error measured
+1.24 / 2.08 mm (median / p95, benchmarks/bench_rig_fidelity.py), without it 1.02 / 1.54 mm.
 
 Only for a rig without a ``[calibration]`` (``Rig.calibration``): a calibration removes the
 errors it can see, and what remains is its measured residual, white noise with the consider
-covariance as before. Estimating the budget scaled down to that residual gave the key a prior so much
-tighter than the data that GTSAM's elimination reported an indeterminate system (the simulated
-oracle's residual is 0). Neither with self-calibration, whose keys model the offset and moment
-scales as drifting.
+covariance as before. The budget scaled down to that residual gave the key a prior so much
+tighter than the data that GTSAM's elimination reported an indeterminate system. Neither with
+self-calibration, whose keys model the offset and moment scales as drifting.
 
 The key lives as long as its graph: every block renews its timestamp (``RigErrorKey.add``), so
 the fixed-lag smoother never marginalizes it. Its factors are linear in θ, so it is never
