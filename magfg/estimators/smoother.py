@@ -8,11 +8,12 @@ p + v·(t − t_k), the gravity-direction factor kept), both in ``magfg.estimato
 "random_walk" (the block's factors on the key, ``magfg.estimators.graph_factors``, and a between
 factor whose noise is given per second, default the paper's Qn); "auto" picks "imu" when the
 samples carry gyro readings. A block the IMU says was at rest (``motion.RestDetector``;
-``at_rest``) gets a zero-velocity prior and a between factor tight in position, so a static
-sensor's information accumulates over the lag and beyond it (marginalized, not forgotten). Its
-orientation stays the gyro's: before the gyro bias is known the rest test cannot tell a slow
-turn (0.4 °/s) from the bias, and a between factor holding the orientation too made the bias
-key absorb the turn, which then drifted the heading by degrees and the track by up to 14 mm.
+``at_rest``) gets a zero-velocity prior and a tight between factor, so a static sensor's
+information accumulates over the lag and beyond it (marginalized, not forgotten). Until the
+gyro bias is known (``BIAS_SETTLE``) the factor holds the position only, the orientation stays
+the gyro's: the rest test cannot yet tell a slow turn (0.4 °/s) from the bias, and holding the
+orientation then made the bias key absorb the turn, which drifted the heading by degrees and
+the track by up to 14 mm. Once the bias is known the test sees such a turn.
 Samples are pushed one at a time; when a block completes, the smoother is updated and the estimate
 of the newest key with its marginal covariance is returned — the real-time answer.
 
@@ -409,8 +410,8 @@ class FixedLagLocalizer:
                 stamps[bias_key] = block.t
         if previous is not None and (model == "random_walk" or tighten):
             sigmas = motion_noise(self.noise, dt, self.settings.process_noise_scale).sigmas()
-            if tighten:  # the position held, the orientation left to the IMU (module docstring)
-                sigmas[3:] *= np.sqrt(self.settings.rest_process_noise_scale)
+            if tighten:  # the position held; the orientation too once the gyro bias is known (module docstring)
+                sigmas[3 if self._bias_unknown() else 0:] *= np.sqrt(self.settings.rest_process_noise_scale)
             graph.add(gtsam.BetweenFactorPose3(previous, key, gtsam.Pose3(), gtsam.noiseModel.Diagonal.Sigmas(sigmas)))
         values.insert(key, initial_pose)
         stamps[key] = block.t
@@ -455,7 +456,11 @@ class FixedLagLocalizer:
         self._imu_window = (self._imu_window + list(zip(block.accel, gyro)))[-max(REST_WINDOW, self.block):]
         accel = np.array([a for a, _ in self._imu_window])
         gyro = None if any(g is None for _, g in self._imu_window) else np.array([g for _, g in self._imu_window])
-        return self._rest.at_rest(accel, gyro, self._bias.gyroscope(), bias_known=self._keys_in_graph * self.block / self.rig.rate > BIAS_SETTLE)
+        return self._rest.at_rest(accel, gyro, self._bias.gyroscope(), bias_known=not self._bias_unknown())
+
+    def _bias_unknown(self):
+        """Whether the graph's IMU chain is younger than BIAS_SETTLE (its gyro bias still the prior's)."""
+        return self._keys_in_graph * self.block / self.rig.rate <= BIAS_SETTLE
 
     @staticmethod
     def _velocity_key(pose_key):
