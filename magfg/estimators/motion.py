@@ -184,6 +184,12 @@ def moving_block_factor(pose_key, velocity_key, block, offsets, epm_moment, nois
     tau, D, c, w = (np.array(o, dtype=float, order="C") for o in offsets)
     D_T = np.swapaxes(D, -1, -2)
     rows = 3 * len(measured)
+    keys = [pose_key, velocity_key]
+    if rig_errors is not None:
+        keys.append(rig_errors[0])
+        J_rig = np.array(rig_errors[1], dtype=float)
+        if J_rig.shape[0] != rows:
+            raise ValueError(f"rig-error rows have shape {J_rig.shape}, expected ({rows}, P)")
     spec = kernel_spec(field_model)
     last = LastLinearization()
 
@@ -218,13 +224,7 @@ def moving_block_factor(pose_key, velocity_key, block, offsets, epm_moment, nois
                 _fill_jacobian(H, J_rig, rows, J_rig.shape[1], index=2)
         return residual
 
-    if rig_errors is None:
-        return gtsam.CustomFactor(noise, [pose_key, velocity_key], error)
-    rig_key, J_rig = rig_errors
-    J_rig = np.array(J_rig, dtype=float)
-    if J_rig.shape[0] != rows:
-        raise ValueError(f"rig-error rows have shape {J_rig.shape}, expected ({rows}, P)")
-    return gtsam.CustomFactor(noise, [pose_key, velocity_key, rig_key], error)
+    return gtsam.CustomFactor(noise, keys, error)
 
 
 def constant_velocity_factor(previous_pose, previous_velocity, pose, dt, sigmas):

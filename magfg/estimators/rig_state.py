@@ -55,22 +55,28 @@ def field_error_names(n_epms):
     return epm + [f"hall_{axis}.{name}" for axis in "xyz" for name in ("gain", "misalignment", "offset")]
 
 
+def estimated_columns(budget, n_epms):
+    """Indices, in ``field_error_names``' order, of the errors ``budget`` allows (σ > 0); none for None."""
+    if budget is None:
+        return np.array([], dtype=int)
+    return np.flatnonzero(field_error_sigmas(budget, n_epms) > 0)
+
+
 class RigErrorKey:
     """The θ key of one graph: created, with its prior, by the first block that uses it."""
 
     def __init__(self, budget, n_epms, index):
         """budget: the considered ``ErrorBudget``; index: a key index unique to this graph."""
-        sigmas = field_error_sigmas(budget, n_epms)
-        self.columns = np.flatnonzero(sigmas > 0)  # errors the budget does not rule out
+        self.columns = estimated_columns(budget, n_epms)
+        self.sigmas = field_error_sigmas(budget, n_epms)[self.columns]
         self.names = [field_error_names(n_epms)[c] for c in self.columns]
-        self.sigmas = sigmas[self.columns]
         self.key = gtsam.symbol(KEY_CHARACTER, index)
         self.in_graph = False
 
     @classmethod
     def for_budget(cls, budget, n_epms, index):
         """A key for ``budget``, or None when it considers no error (nothing to estimate)."""
-        if budget is None or not np.any(field_error_sigmas(budget, n_epms) > 0):
+        if not len(estimated_columns(budget, n_epms)):
             return None
         return cls(budget, n_epms, index)
 

@@ -72,7 +72,7 @@ from magfg.estimators.noise import graph_noise, rig_error_covariance, rig_error_
 from magfg.estimators.outliers import SampleScreen
 from magfg.estimators.rig_sensitivity import rig_error_information, rig_error_rows
 from magfg.estimators.rig_state import KEY_CHARACTER as RIG_KEY_CHARACTER
-from magfg.estimators.rig_state import RELINEARIZE_NEVER, RigErrorKey
+from magfg.estimators.rig_state import RELINEARIZE_NEVER, RigErrorKey, estimated_columns
 from magfg.estimators.quality import BLOCK_GATE, MAX_REDUCED_CHI2, QualityGate, assess_estimate, inflated
 from magfg.estimators.self_calibration import CalibrationChain, calibrated_block_factors, require_params
 from magfg.core.sample import SampleAccount
@@ -197,9 +197,9 @@ class FixedLagLocalizer:
         for kind, dimension in {"b": 6, "o": 3, "s": len(self.epm_moment)}.items():
             thresholds.insert((kind, np.full(dimension, threshold)))
         thresholds.insert(("v", np.full(3, threshold / span)))
-        rig_key = RigErrorKey.for_budget(self.noise.rig_errors, len(self.epm_moment), 0)
-        if rig_key is not None:
-            thresholds.insert((RIG_KEY_CHARACTER, np.full(len(rig_key.columns), RELINEARIZE_NEVER)))
+        rig_errors = estimated_columns(self.noise.rig_errors, len(self.epm_moment))
+        if len(rig_errors):
+            thresholds.insert((RIG_KEY_CHARACTER, np.full(len(rig_errors), RELINEARIZE_NEVER)))
         return thresholds
 
     def _new_calibration_chain(self):
@@ -310,8 +310,8 @@ class FixedLagLocalizer:
         self._newest_chi2, self._newest_rows = self._own_chi2()
         covariance = inflated(np.asarray(self._smoother.marginalCovariance(self._last_key)),
                               self._newest_chi2, self._newest_rows)
-        rotation, position = self._last_pose.rotation().matrix(), np.asarray(self._last_pose.translation())
         if self._rig_key is None:  # the rig errors are no key of this graph: add the bias they cause
+            rotation, position = self._last_pose.rotation().matrix(), np.asarray(self._last_pose.translation())
             self._recent = [(t, terms) for t, terms in self._recent if t > self._last_t - self.settings.lag]
             self._recent += [(b.t, rig_error_terms(self.noise, rotation, position, b, self.epm_moment,
                                                    self.rig.up_world)) for b in blocks]
