@@ -42,7 +42,7 @@ def before(rig):
         rig.factor_graph, model_relative_error={k: 0.0 for k in rig.factor_graph.model_relative_error}))
     return (rig, QualityGate(max_reduced_chi2=1000.0),
             SmootherSettings(lost_reduced_chi2=1000.0, gate=QualityGate(max_reduced_chi2=150.0)),
-            InitializerSettings(max_reduced_chi2=1000.0))
+            InitializerSettings(max_reduced_chi2=1000.0, fix_chi2_quantile=None))
 
 
 def after(rig):

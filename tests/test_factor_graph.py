@@ -12,6 +12,7 @@ from magfg.estimators.batch import batch_refine
 from magfg.estimators.blocks import blocks_of
 from magfg.core.evaluation import evaluate
 from magfg.estimators.initializer import GlobalInitializer
+from magfg.estimators.quality import MAX_REDUCED_CHI2
 from magfg.core.metrics import angle_error_deg, position_error
 from magfg.sim.simulator import SimulationSpec, simulate
 from magfg.estimators.smoother import FixedLagLocalizer
@@ -139,6 +140,29 @@ def test_python_driven_lm_converges_from_a_random_start(rig):
     pose = solved.values.atPose3(0)
     assert position_error(p, pose.translation()) < 1e-4
     assert angle_error_deg(R, pose.rotation().matrix()) < 0.05
+
+
+def _exact_rig(rig):
+    """``rig`` with no error budget and no model error: the graph's noise is the sensor's alone."""
+    rig = rig.assuming_errors("none")
+    return replace(rig, calibration_field_relative_error=None, factor_graph=replace(
+        rig.factor_graph, model_relative_error={k: 0.0 for k in rig.factor_graph.model_relative_error}))
+
+
+def test_a_fix_passes_the_noise_models_chi2_test(rig):
+    """Readings twice as noisy as the noise model says fit the true pose at χ²/dof ≈ 4: within the
+    plain gate of 5, but no fix, since a claim with no prior must pass the χ² test of its window's
+    degrees of freedom; at the modelled noise the same window is a fix."""
+    exact = _exact_rig(rig)
+    noisy = replace(exact, magnetometer=replace(exact.magnetometer, noise=2.0 * exact.magnetometer.noise))
+    results = {}
+    for label, truth_rig in (("modelled", exact), ("twice as noisy", noisy)):
+        recording = simulate(SimulationSpec(seconds=0.8, seed=21), truth_rig)
+        results[label] = GlobalInitializer(exact, recording.epm_moment).solve(blocks_of(recording, 20))
+    assert results["modelled"].ok, results["modelled"].reason
+    refused = results["twice as noisy"]
+    assert not refused.ok and refused.reason.startswith("poor fit")
+    assert 2.0 < refused.reduced_chi2 < MAX_REDUCED_CHI2
 
 
 def test_initializer_refuses_data_no_pose_explains(rig):

@@ -39,12 +39,11 @@ from dataclasses import dataclass
 import gtsam
 import numpy as np
 from scipy.optimize import least_squares
-from scipy.stats import qmc
+from scipy.stats import chi2 as chi2_distribution, qmc
 
 from dataclasses import replace
 
 from factors.gtsam_factors import gravity_factor, noise_model
-from factors.models import field_norm
 from magfg.estimators.blocks import merge_blocks, unit_direction
 from magfg.estimators.graph_factors import block_factors
 from magfg.estimators.motion import in_block_offsets, moving_block_factor
@@ -66,12 +65,19 @@ REFINE_EVALUATIONS_PER_PIECE = 10  # residual evaluations of one refinement piec
 # Work units of one piece of each kind: (fixed, per field evaluation at one point, i.e. per
 # configuration × EPM); one unit ≈ InitializerSettings.unit_seconds (benchmarks/bench_reinit.py).
 PIECE_UNITS = {
-    "check": (500.0, 2.0),  # the window's checks and factors; a Wahba rotation
+    "check": (1000.0, 4.0),  # the window's checks and factors; a Wahba rotation
     "score": (0.0, 1.0),  # per candidate scored
-    "refine": (450.0, 0.5),  # per residual evaluation (with its Jacobian) of the position refinement
+    "refine": (225.0, 0.5),  # per residual evaluation (with its Jacobian) of the position refinement
     "polish": (1200.0, 0.5),  # per GTSAM LM iteration
-    "decide": (700.0, 0.5),  # the marginal covariance and the verdict
+    "decide": (1600.0, 1.0),  # the marginal covariance and the verdict
 }
+
+
+def fix_chi2_limit(settings, dof):
+    """The largest χ²/dof of a fix on ``dof`` degrees of freedom (``InitializerSettings``)."""
+    if settings.fix_chi2_quantile is None:
+        return settings.max_reduced_chi2
+    return min(settings.max_reduced_chi2, chi2_distribution.ppf(settings.fix_chi2_quantile, dof) / dof)
 
 
 def piece_units(kind, size, count=1):
@@ -93,16 +99,23 @@ class InitializerSettings:
     # χ²/dof above this is no fix: no longer noise and rig error (``quality.MAX_REDUCED_CHI2``)
     # but a wrong pose or a wrong model.
     max_reduced_chi2: float = MAX_REDUCED_CHI2
+    # A fix is a claim made with no prior to contradict it, so its window must also pass the χ² test
+    # of the noise model: χ² at most this quantile of the χ² distribution of its degrees of freedom
+    # (1.4-1.5 × dof at the windows' 80-160 dof). Measured (m = 1-3, static to 30 mm/s, 170 runs):
+    # fixes on the nominal rig have χ²/dof below 0.9 (the budget's ε is conservative), on a calibrated
+    # or oracle rig 0.7-1.3; a sign-flipped field, which no pose explains, found windows at 2.5 and 3.3.
+    # None: max_reduced_chi2 alone.
+    fix_chi2_quantile: float | None = 0.999
     max_position_sigma: float = 5e-3  # m, largest marginal position standard deviation of a fix
     max_rotation_sigma: float = np.radians(3.0)  # rad
     # Real time: a real-time caller spends on the search at most this fraction of each block's
     # duration, at unit_seconds of compute per work unit (one core, benchmarks/bench_reinit.py).
     budget_fraction: float = 0.8
-    # s of compute per work unit, an upper bound (benchmarks/bench_reinit.py: 0.5-0.6 µs on average and 1.2 µs
-    # for the costliest kind of piece on a quiet 2-core machine; 1.6-3.2 µs on a loaded one, before the
-    # kernels were compiled). Not lowered: with twice the budget the search also finds well-fitting "fixes"
-    # in data that no pose explains (a sign-flipped field), which the acceptance test alone does not refuse.
-    unit_seconds: float = 3e-6
+    # s of compute per work unit, an upper bound (benchmarks/bench_reinit.py: 0.5-0.75 µs on average and
+    # at most 0.9 µs for any kind of piece on a quiet 2-core machine), so a search block costs at most
+    # about 0.3 of the block's duration, 0.6 on a machine twice as slow. (At 3 µs a fresh search took
+    # 2-3 blocks and the first fix came after 1 s of data on a tenth of the poses.)
+    unit_seconds: float = 1.5e-6
 
 
 @dataclass
@@ -138,6 +151,9 @@ class GlobalInitializer:
         if not (0 < self.settings.budget_fraction <= 1 and self.settings.unit_seconds > 0):
             raise ValueError(f"the search budget needs 0 < budget_fraction ≤ 1 and unit_seconds > 0, got "
                              f"{self.settings.budget_fraction} and {self.settings.unit_seconds}")
+        quantile = self.settings.fix_chi2_quantile
+        if quantile is not None and not 0 < quantile < 1:
+            raise ValueError(f"fix_chi2_quantile must be in (0, 1) or None, got {quantile}")
         self.noise = graph_noise(rig)
         self.field_model = rig.field_model
         half = rig.workspace_side / 2.0 + CANDIDATE_MARGIN
@@ -194,14 +210,19 @@ class GlobalInitializer:
         return chosen
 
     def _norm_residual(self, window, measured_norm):
-        """(residual, jacobian) of the field norms in σ, functions of the position alone."""
-        identity = np.eye(3)
+        """(residual, jacobian) of the field norms in σ, functions of the position (m, world) alone;
+        one field evaluation serves both at a position (LM asks for them at the same points)."""
+        last = {}
 
         def evaluate(p):
-            return field_norm(identity, p, window.epm_position, window.epm_axis, self.epm_moment, self.field_model)
+            if last.get("position") != tuple(p):
+                field, gradient = self.field_model(p, window.epm_position, window.epm_axis, self.epm_moment)
+                norm = np.linalg.norm(field, axis=-1)
+                last.update(position=tuple(p), norm=norm, slope=np.einsum("ki,kij->kj", field, gradient) / norm[:, None])
+            return last
 
-        return (lambda p: (evaluate(p)[0] - measured_norm) / self.noise.field,
-                lambda p: evaluate(p)[1][:, 0, 3:] / self.noise.field)
+        return (lambda p: (evaluate(p)["norm"] - measured_norm) / self.noise.field,
+                lambda p: evaluate(p)["slope"] / self.noise.field)
 
     def _orientation(self, position, mag, epm_position, epm_axis, up):
         field_world, _ = self.field_model(position, epm_position, epm_axis, self.epm_moment)
@@ -239,8 +260,9 @@ class GlobalInitializer:
         position_sigma = np.sqrt(np.linalg.eigvalsh(result.covariance[3:, 3:]).max())
         rotation_sigma = np.sqrt(np.linalg.eigvalsh(result.covariance[:3, :3]).max())
         s = self.settings
-        if reduced > s.max_reduced_chi2:
-            result.reason = f"poor fit: χ²/dof = {reduced:.1f} > {s.max_reduced_chi2:g}"
+        limit = fix_chi2_limit(s, dof)
+        if reduced > limit:
+            result.reason = f"poor fit: χ²/dof = {reduced:.2f} > {limit:.2f} at {dof} dof"
         elif runner_up < s.ambiguity_chi2:
             result.reason = f"ambiguous: a distinct pose fits within Δχ² = {runner_up:.1f}"
         elif position_sigma > s.max_position_sigma or rotation_sigma > s.max_rotation_sigma:
@@ -283,6 +305,11 @@ class Search:
         self.last_piece = None
         self._steps = self._attempt(seed)
         self._next = next(self._steps)
+
+    @property
+    def next_cost(self):
+        """Work units of the next piece ``advance`` would run (0 once decided)."""
+        return 0.0 if self.result is not None else self._next[1]
 
     def advance(self, budget):
         spent = 0.0

@@ -240,26 +240,35 @@ class FixedLagLocalizer:
     def _search(self, block):
         """Advance the (re)initialization on its per-block budget: an attempt runs on the window of
         pending blocks at its start, seeded with the last good pose, and resumes at the next block
-        until it decides; a fix starts the graph with every block pending by then."""
+        until it decides; a fix starts the graph with every block pending by then. An attempt that
+        ends without a fix on a window older than this block leaves the rest of the budget to a new
+        attempt on the window with this block."""
         self._pending.append(block)
         horizon = block.t - self.settings.init_window
         self._pending = [b for b in self._pending if b.t > horizon]
-        if self._attempt is None:
-            moving = self._seen_moving(block)
-            if moving:
-                self._pending = [b for b in self._pending if b.t > block.t - self.settings.moving_init_window]
-            self._attempt = self.initializer.search(self._pending, seed=self._seed, moving=moving, bias=self._bias)
-            self._attempt_end = block.t
-        used = self._attempt.units
-        result = self._attempt.advance(self.search_budget)
-        spent = self._attempt.units - used
         self.search_blocks += 1
+        spent = 0.0
+        result = None
+        while result is None or not result.ok:
+            if self._attempt is None:
+                moving = self._seen_moving(block)
+                if moving:
+                    self._pending = [b for b in self._pending if b.t > block.t - self.settings.moving_init_window]
+                self._attempt = self.initializer.search(self._pending, seed=self._seed, moving=moving, bias=self._bias)
+                self._attempt_end = block.t
+            if spent > 0 and spent + self._attempt.next_cost > self.search_budget:
+                break  # the new attempt starts at the next block
+            used = self._attempt.units
+            result = self._attempt.advance(self.search_budget - spent)
+            spent += self._attempt.units - used
+            if result is None:
+                break
+            self.last_init, self._attempt = result, None
+            if not result.ok and self._attempt_end == block.t:
+                break  # that window held this block already: wait for new data
         self.search_units += spent
         self.search_max_units = max(self.search_max_units, spent)
-        if result is None:
-            return None
-        self.last_init, self._attempt = result, None
-        if not result.ok:
+        if result is None or not result.ok:
             return None
         pose = gtsam.Pose3(gtsam.Rot3(result.rotation), result.position)
         pending, self._pending = self._pending, []
