@@ -71,6 +71,9 @@ def test_the_sweep_fans_a_4x4x2_grid_out_over_the_cluster(cluster, rig, tmp_path
     assert len(rows) == 64 and len(cells) == 32 and {r["estimator"] for r in rows} == {"ekf", "smoother"}
     markdown = (tmp_path / "sweep.md").read_text()
     assert markdown.count("\n| ") == 65 and (tmp_path / "sweep.png").stat().st_size > 10_000
+    point = tmp_path / "points" / "m=3_n=10_errors=realistic"  # summary and report; the sweep draws the figure
+    assert sorted(f.name for f in point.iterdir()) == ["report.md", "summary.json"]
+    assert "Not drawn: a point of a sweep" in (point / "report.md").read_text()
     # The oracle: one grid point run on its own, in this process.
     params = dataclasses.replace(observer.QUICK, m_values=(3,), n_values=(10,), errors="realistic")
     alone = observer.run(params, tmp_path / "alone", Execution(jobs=1, backend="sequential", progress=False), rig)

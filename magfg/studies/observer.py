@@ -91,8 +91,8 @@ def _claims(stats, params):
     return claims
 
 
-def run(params, out_dir, execution=None, rig=None):
-    """Run the observer sweep; writes summary.json, observer.png and report.md."""
+def run(params, out_dir, execution=None, rig=None, figures=True):
+    """Run the observer sweep; writes summary.json, observer.png (unless not ``figures``) and report.md."""
     start = time.perf_counter()
     check_paths(params.paths)
     execution = execution or Execution()
@@ -111,7 +111,7 @@ def run(params, out_dir, execution=None, rig=None):
                           for task in tasks]
         outcomes = run_chunks(_smoother_cell, smoother_tasks, execution, desc="observer smoother")
         smoother = {cell: summarize(o, cell[1]) for cell, o in zip(cells, outcomes)}
-    output = StudyOutput(out_dir)
+    output = StudyOutput(out_dir, figures)
     _plot(output, ekf, smoother, params)
     summary = {
         "study": "observer",

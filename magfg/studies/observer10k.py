@@ -106,8 +106,9 @@ def _headline(traces, orientation_limit):
                 ((steps["orientation"] > 0) & (steps["orientation"] < orientation_limit)).mean())}
 
 
-def run(params, out_dir, execution=None, rig=None):
-    """Run the 10k study; writes summary.json, observer10k.png, observer10k_why.png, report.md."""
+def run(params, out_dir, execution=None, rig=None, figures=True):
+    """Run the 10k study; writes summary.json, observer10k.png and observer10k_why.png (unless not
+    ``figures``), report.md."""
     if params.iterations <= CONVERGED_STEPS:
         raise ValueError(f"iterations must exceed the criterion's {CONVERGED_STEPS} steps, got {params.iterations}")
     if params.poses < 1 or params.chunk < 1:
@@ -140,7 +141,7 @@ def run(params, out_dir, execution=None, rig=None):
     by_paths = {params.paths: _headline(traces, orientation_limit)}
     if count:
         by_paths[other_paths(params.paths)] = _headline(gathered[variants(params.paths)[0]][0], orientation_limit)
-    output = StudyOutput(out_dir)
+    output = StudyOutput(out_dir, figures)
     _plot(output, traces, steps, params)
     _plot_why(output, diagnostics, params.paths)
     summary = {

@@ -35,14 +35,19 @@ def figure(rows=1, columns=1, width=6.4, height=4.2, **kwargs):
 
 
 class StudyOutput:
-    """One study's output directory."""
+    """One study's output directory. With ``figures=False`` (a sweep's points: the sweep draws one
+    figure of the grid) figures are not rendered, and the report says so."""
 
-    def __init__(self, out_dir):
+    def __init__(self, out_dir, figures=True):
         self.dir = Path(out_dir)
         self.dir.mkdir(parents=True, exist_ok=True)
+        self.draws_figures = figures
         self.figures = []
 
     def save_figure(self, fig, name):
+        """Render ``fig`` to NAME.png (130 dpi); None, not rendered, without figures."""
+        if not self.draws_figures:
+            return None
         path = self.dir / f"{name}.png"
         fig.savefig(path, dpi=130)
         self.figures.append(path.name)
@@ -60,7 +65,8 @@ class StudyOutput:
         lines += [f"| {claim} | {paper} | {ours} | {verdict} |" for claim, paper, ours, verdict in comparison]
         for heading, text in sections:
             lines += ["", f"## {heading}", "", text.strip()]
-        lines += ["", "## Figures", ""] + [f"![{name}]({name})" for name in self.figures]
+        lines += ["", "## Figures", ""] + ([f"![{name}]({name})" for name in self.figures] if self.draws_figures else
+                                           ["Not drawn: a point of a sweep (its figure is the sweep's sweep.png)."])
         path = self.dir / "report.md"
         path.write_text("\n".join(lines) + "\n")
         return path

@@ -11,7 +11,8 @@ Each grid point is one chunk of ``run_chunks``: it runs the whole study on one w
 (sequential inside, no cache) in a temporary folder and returns the files it wrote as
 bytes, so workers need no shared file system; the sweep's cache holds one entry per
 point, so an interrupted sweep resumes point by point. The files land in
-OUT/points/<label>/ (summary.json, report.md, figures); the table has one row per point,
+OUT/points/<label>/ (summary.json and report.md; the points draw no figures, the sweep draws
+one of the grid, and a point's own figures are a run of its study alone); the table has one row per point,
 study cell (m, n) and estimator; positions in m (the Markdown shows mm).
 """
 
@@ -149,7 +150,8 @@ def label(point, grid):
 def _point(study, params, rig):
     """One grid point: the whole study in a temporary folder; {file name: bytes} of what it wrote."""
     with tempfile.TemporaryDirectory(prefix="magfg-sweep-") as folder:
-        SWEEPABLE[study].module.run(params, folder, Execution(jobs=1, backend="sequential", progress=False), rig)
+        SWEEPABLE[study].module.run(params, folder, Execution(jobs=1, backend="sequential", progress=False), rig,
+                                    figures=False)
         return {path.name: path.read_bytes() for path in sorted(Path(folder).iterdir()) if path.is_file()}
 
 
