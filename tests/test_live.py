@@ -665,7 +665,7 @@ def test_moving_emulated_run_feeds_the_gyro_to_the_estimator_and_shows_speed(rig
     from magfg.sim.sensor_motion import MotionSpec
 
     motion = MotionSpec("move", speed=0.002, turn=np.radians(4.0))
-    emulated = draw_emulated_rig(rig, n_epms=2, seconds=4.0, seed=6, fault_rate=0.0, motion=motion)
+    emulated = draw_emulated_rig(rig, n_epms=2, seconds=6.0, seed=6, fault_rate=0.0, motion=motion)
     pushed = []
 
     class Recorder:
@@ -682,7 +682,7 @@ def test_moving_emulated_run_feeds_the_gyro_to_the_estimator_and_shows_speed(rig
     stream, clock = io.StringIO(), SimClock(T0)
     view = LiveView(stream=stream, clock=clock)
     result = run_pipeline(EmulatedSensors(emulated, rig.rate), simulated_source(emulated),
-                          Recorder(FixedLagLocalizer(rig, emulated.epm_moment)), seconds=4.0, clock=clock, view=view)
+                          Recorder(FixedLagLocalizer(rig, emulated.epm_moment)), seconds=6.0, clock=clock, view=view)
     assert result.reader_error is None and len(pushed) > 100
     gyro = np.array([s.gyro for s in pushed])
     truth = emulated.sensor(np.array([s.t for s in pushed])).angular_rate + emulated.gyro_bias

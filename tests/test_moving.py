@@ -11,7 +11,9 @@ import pytest
 from magfg.estimators.batch import batch_refine
 from magfg.estimators.blocks import blocks_of
 from magfg.estimators.initializer import GlobalInitializer, InitResult
-from magfg.estimators.motion import RestClock, in_block_offsets, moving_block_factor, resolve_motion_model, sample_poses
+from magfg.estimators.blocks import merge_blocks
+from magfg.estimators.motion import (RestClock, gyro_bias_sensitivity, in_block_offsets, moving_block_factor,
+                                     resolve_motion_model, sample_poses)
 from magfg.estimators.smoother import FixedLagLocalizer, SmootherSettings
 from magfg.sim.sensor_motion import MotionSpec
 from magfg.sim.simulator import SimulationSpec, simulate
@@ -152,7 +154,43 @@ def test_static_smoother_is_within_1_3_of_the_static_batch(rig):
     assert np.median(ratios) < 1.3
 
 
-@pytest.mark.parametrize("seed", [0, 1, 3])
+def test_the_rows_follow_the_gyro_bias_to_first_order(rig):
+    """A 0.8 s window at 10 mm/s and 20 °/s, its offsets integrated with a gyro bias 0.3-0.4 °/s off
+    the truth: the rows, with the bias key at that difference, are the rows integrated with the true
+    bias to within 5 % of the difference's effect (here 2 mT: gravity leaking into the integrated
+    specific force moves the poses by millimetres; the rest is second order), whether the key is a
+    Vector3 or the chain's ConstantBias."""
+    recording = moving_recording(1, 0.01, 20.0, seconds=2.0)
+    window = merge_blocks(blocks_of(recording, rig.block, rig=rig)[2:4])
+    true_bias = gtsam.imuBias.ConstantBias(recording.truth_rig_accel_bias, recording.attrs["truth_gyro_bias"])
+    error = np.radians([0.3, -0.2, 0.4])
+    used = gtsam.imuBias.ConstantBias(true_bias.accelerometer(), true_bias.gyroscope() - error)
+    k = int(np.searchsorted(recording.t, window.t))
+    values = gtsam.Values()
+    values.insert(1, gtsam.Pose3(gtsam.Rot3(rotation_at(recording, k)), recording.truth_position[k]))
+    values.insert(2, (recording.truth_position[k + 1] - recording.truth_position[k - 1]) * rig.rate / 2.0)
+    noise = gtsam.noiseModel.Unit.Create(3 * window.n_configurations)
+
+    def rows(bias, **key):
+        offsets = in_block_offsets(window, rig.gravity_world, bias)
+        return moving_block_factor(1, 2, window, offsets, recording.epm_moment, noise, rig.field_model, **key)
+
+    exact, stale = rows(true_bias).unwhitenedError(values), rows(used).unwhitenedError(values)
+    assert np.linalg.norm(exact - stale) > 1e-5  # T: far above the field noise
+    sensitivity = gyro_bias_sensitivity(window, rig.gravity_world, used)
+    with_vector, with_bias = gtsam.Values(values), gtsam.Values(values)
+    with_vector.insert(3, error)
+    with_bias.insert(3, true_bias)
+    for key_values, key in ((with_vector, (3, *sensitivity)), (with_bias, (3, *sensitivity, used))):
+        followed = rows(used, gyro_bias=key).unwhitenedError(key_values)
+        assert np.linalg.norm(followed - exact) < 0.05 * np.linalg.norm(exact - stale)
+    J_vector = rows(used, gyro_bias=(3, *sensitivity)).linearize(with_vector).jacobian()[0][:, -3:]
+    J_bias = rows(used, gyro_bias=(3, *sensitivity, used)).linearize(with_bias).jacobian()[0][:, -6:]
+    np.testing.assert_allclose(J_bias[:, 3:], J_vector, rtol=1e-9, atol=1e-12)  # [accelerometer, gyroscope]
+    assert not J_bias[:, :3].any()
+
+
+@pytest.mark.parametrize("seed", [0, 1, 6])
 def test_a_moving_window_is_fixed_at_its_end_with_its_velocity(rig, seed):
     """30 mm/s and 45 °/s over a 0.8 s window: the static search cannot explain it (no fix, or a wrong
     one); modelling the window's motion from the IMU finds the pose at its last sample."""

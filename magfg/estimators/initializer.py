@@ -19,10 +19,12 @@ with a velocity key beside it, and every configuration is at its own pose predic
 IMU readings (``magfg.estimators.motion.in_block_offsets``: the gyro's rotation, the
 accelerometer's specific force; without a gyro, constant velocity): steps 1–3 run on the field
 and accelerometer readings rotated into the key's frame, the polish on ``moving_block_factor``
-with a velocity prior of the robot's top speed, and the accelerometer's direction stands for
-gravity only to within the robot's largest acceleration (rig.toml [robot]). Keep a moving
-window short (the smoother's ``moving_init_window``): over it the IMU's uncorrected bias and, for
-the position search, the travel must stay small against the field's resolution.
+with a velocity prior of the robot's top speed and, with a gyro, a gyro-bias key under the turn-on
+bias' prior (the offsets follow it to first order: ``motion.gyro_bias_sensitivity``; without it, a
+0.3 °/s bias left fixes several degrees off), and the accelerometer's direction stands for gravity
+only to within the robot's largest acceleration (rig.toml [robot]). Keep a moving window short (the
+smoother's ``moving_init_window``): over it the accelerometer's uncorrected bias and, for the
+position search, the travel must stay small against the field's resolution.
 
 The search is anytime (``Search``): its work is cut into pieces, each charged in work units
 before it runs (one unit ≈ one EPM field evaluation at one point in the vectorized candidate
@@ -46,12 +48,14 @@ from dataclasses import replace
 from factors.gtsam_factors import gravity_factor, noise_model
 from magfg.estimators.blocks import merge_blocks, unit_direction
 from magfg.estimators.graph_factors import block_factors
-from magfg.estimators.motion import in_block_offsets, moving_block_factor
+from magfg.estimators.imu import bias_prior_sigmas
+from magfg.estimators.motion import gyro_bias_sensitivity, in_block_offsets, moving_block_factor
 from magfg.estimators.noise import graph_noise
 from magfg.estimators.quality import MAX_REDUCED_CHI2
 
 POSE_KEY = 0
 VELOCITY_KEY = 1  # a moving window's velocity (m/s, world)
+GYRO_BIAS_KEY = 2  # a moving window's gyro bias beyond the caller's estimate (rad/s, sensor frame)
 CANDIDATE_MARGIN = 0.02  # m searched beyond each workspace face
 # Two configurations make the pose observable (the paper's bound), but the position search
 # fits three unknowns to the field norms, so it needs at least three.
@@ -290,10 +294,12 @@ class Search:
         self.moving = bool(moving)
         # What steps 1-3 see: the readings in the frame of the key (the window's last sample).
         self.view = self.window
+        self.gyro_bias = None  # a moving window's ``gyro_bias_sensitivity``, with a gyro
         if self.moving:
             window = self.window
-            self.offsets = in_block_offsets(window, initializer.rig.gravity_world, bias,
-                                            with_imu=window.imu_ok and window.gyro is not None)
+            with_gyro = window.imu_ok and window.gyro is not None
+            self.offsets = in_block_offsets(window, initializer.rig.gravity_world, bias, with_imu=with_gyro)
+            self.gyro_bias = gyro_bias_sensitivity(window, initializer.rig.gravity_world, bias) if with_gyro else None
             D = self.offsets[1]
             up = window.up_sensor
             if window.imu_ok and window.gyro is not None and len(D):
@@ -328,8 +334,9 @@ class Search:
                 self.result = done.value
         return self.result
 
-    def _graph(self):
-        """The window's factors on the pose key (and, moving, the velocity key with its prior)."""
+    def _graph(self, with_gyro_bias=True):
+        """The window's factors on the pose key (and, moving, the velocity key and with a gyro, unless
+        not ``with_gyro_bias``, the gyro bias key, each with its prior)."""
         ini, window = self.initializer, self.window
         graph = gtsam.NonlinearFactorGraph()
         if not self.moving:
@@ -338,8 +345,12 @@ class Search:
                 graph.add(factor)
             return graph
         sigmas = noise_model(ini.noise.field_sigmas(window.mag).ravel())
+        gyro_bias = None if self.gyro_bias is None or not with_gyro_bias else (GYRO_BIAS_KEY, *self.gyro_bias)
         graph.add(moving_block_factor(POSE_KEY, VELOCITY_KEY, window, self.offsets, ini.epm_moment, sigmas,
-                                      ini.field_model))
+                                      ini.field_model, gyro_bias=gyro_bias))
+        if gyro_bias is not None:  # the turn-on bias, which the caller's estimate may not have removed
+            graph.add(gtsam.PriorFactorVector(GYRO_BIAS_KEY, np.zeros(3), gtsam.noiseModel.Diagonal.Sigmas(
+                bias_prior_sigmas(ini.rig, 0.0)[3:])))
         if self.view.up_sensor is not None:
             sigma = np.hypot(ini.noise.gravity / np.sqrt(window.accel_count),
                              ini.rig.robot.max_acceleration / ini.noise.gravity_norm)
@@ -355,6 +366,17 @@ class Search:
             values.insert(VELOCITY_KEY, np.zeros(3))
         return values
 
+    def _polish_from(self, graphs, pose, size):
+        """Generator: the polish of ``pose`` on ``graphs`` = (the graph, the graph without the gyro-bias
+        key); returns (values, χ²). With a gyro-bias key the pose is polished without it first: a
+        free bias from a start far off wanders into wrong basins (the rows are first order in it)."""
+        graph, without_bias = graphs
+        values = self._values(pose)
+        if self.gyro_bias is not None:
+            values, _ = yield from self._polish(without_bias, values, size)
+            values.insert(GYRO_BIAS_KEY, np.zeros(3))
+        return (yield from self._polish(graph, values, size))
+
     def _attempt(self, seed):
         """Generator: yields each piece's (kind, cost in work units) before running it; returns the InitResult."""
         ini, window = self.initializer, self.view
@@ -364,9 +386,10 @@ class Search:
         reason = ini._window_reason(window)
         if reason is not None:
             return InitResult(False, reason, configurations=k)
-        graph = self._graph()
+        graphs = (self._graph(), self._graph(with_gyro_bias=False)) if self.gyro_bias is not None else (self._graph(),) * 2
+        graph = graphs[0]
         if seed is not None:
-            seeded = yield from self._polish(graph, self._values(seed), size)
+            seeded = yield from self._polish_from(graphs, seed, size)
             yield "decide", piece_units("decide", size)
             result = ini._decide(graph, [seeded], k, self.moving)
             if result.ok:
@@ -385,7 +408,7 @@ class Search:
             p = yield from self._refine(residual, jacobian, p, size)
             yield "check", piece_units("check", size)
             rotation = ini._orientation(p, window.mag, window.epm_position, window.epm_axis, window.up_sensor)
-            solutions.append((yield from self._polish(graph, self._values(gtsam.Pose3(gtsam.Rot3(rotation), p)), size)))
+            solutions.append((yield from self._polish_from(graphs, gtsam.Pose3(gtsam.Rot3(rotation), p), size)))
         yield "decide", piece_units("decide", size)
         return ini._decide(graph, solutions, k, self.moving)
 

@@ -12,8 +12,10 @@ known), so the in-block poses are predicted from the block key rather than estim
 
 with Dᵢ = ΔR_{ik}ᵀ and cᵢ = Dᵢ (Δv_{ik} τᵢ − Δp_{ik}) from the readings preintegrated from tᵢ to t_k
 (GTSAM's ΔR, Δv, Δp convention: p_k = pᵢ + vᵢτ + ½gτ² + Rᵢ Δp_{ik}), about the bias estimate at the
-time the block is added (the bias is held fixed inside the block: over 0.4 s a 0.5 °/s gyro error
-turns 3.5 mrad, below the field's resolution of the pose; the IMU factors carry the bias).
+time the block is added. The gyro bias matters more than its turn suggests: 0.3 °/s over 0.8 s turns
+Dᵢ by 4 mrad but leaks gravity into the integrated specific force, moving cᵢ by about g δb τ³/6 = 4 mm,
+tens of µT. So the rows follow the gyro bias to first order (``gyro_bias_sensitivity``): in the smoother
+the chain's bias key, in a moving search window a bias key of its own with the turn-on bias as prior.
 Without a gyro ("constant_velocity"): Dᵢ = I, cᵢ = 0 and no gravity term, pᵢ = p_k − v_k τᵢ.
 ``moving_block_factor`` evaluates every sample's field at its pose, its Jacobian chained to the
 key's pose (right perturbation, as ``factors.models``) and velocity.
@@ -116,6 +118,32 @@ def _imu_offsets(t, gyro, accel, field_index, tau):
     return D, c
 
 
+GYRO_BIAS_STEP = 1e-4  # rad/s: the central difference of ``gyro_bias_sensitivity``
+
+
+def gyro_bias_sensitivity(block, gravity_world, bias=None):
+    """How the block's in-block offsets move with the gyro bias under them: S_rot (k, 3, 3), the
+    change of Dᵢ as a rotation vector φᵢ (Dᵢ → Exp(φᵢ) Dᵢ, key frame) per rad/s of bias (sensor
+    frame), and S_pos (k, 3, 3) m/(rad/s), the change of cᵢ; central differences of
+    ``in_block_offsets`` about ``bias``. A gyro bias error leaks gravity into the integrated
+    specific force, so cᵢ moves by about g δb τᵢ³/6 (4 mm at 0.3 °/s over 0.8 s), Dᵢ by δb τᵢ."""
+    bias = bias or gtsam.imuBias.ConstantBias()
+    k = block.n_configurations
+    S_rot, S_pos = np.empty((k, 3, 3)), np.empty((k, 3, 3))
+    for j in range(3):
+        step = np.zeros(3)
+        step[j] = GYRO_BIAS_STEP
+        _, D_plus, c_plus, _ = in_block_offsets(block, gravity_world, gtsam.imuBias.ConstantBias(
+            bias.accelerometer(), bias.gyroscope() + step))
+        _, D_minus, c_minus, _ = in_block_offsets(block, gravity_world, gtsam.imuBias.ConstantBias(
+            bias.accelerometer(), bias.gyroscope() - step))
+        M = D_plus @ np.swapaxes(D_minus, -1, -2)  # a turn of 2e-4 rad: its log is vee(M − Mᵀ)/2 to 1e-8
+        S_rot[:, :, j] = np.stack([M[:, 2, 1] - M[:, 1, 2], M[:, 0, 2] - M[:, 2, 0], M[:, 1, 0] - M[:, 0, 1]],
+                                  axis=-1) / (4 * GYRO_BIAS_STEP)
+        S_pos[:, :, j] = (c_plus - c_minus) / (2 * GYRO_BIAS_STEP)
+    return S_rot, S_pos
+
+
 def sample_poses(R, p, v, offsets):
     """World-from-sensor poses (k, 3, 3), (k, 3) of the configurations, from the key (R, p, v)."""
     tau, D, c, w = offsets
@@ -172,12 +200,19 @@ def compile_kernels(field_model, epm_position, epm_axis, epm_moment, gravity_wor
                             gtsam.noiseModel.Unit.Create(6), field_model).linearize(values)
 
 
-def moving_block_factor(pose_key, velocity_key, block, offsets, epm_moment, noise, field_model, rig_errors=None):
+def moving_block_factor(pose_key, velocity_key, block, offsets, epm_moment, noise, field_model, rig_errors=None,
+                        gyro_bias=None):
     """The block's field rows (3k) with configuration i at its own pose (``sample_poses``), on the
     keys (Pose3, Vector3 velocity m/s world). Field models of ``factors.compiled_rows`` run compiled.
 
     rig_errors: None, or (key, J_θ (3k, P)) of the graph's rig-error key (``magfg.estimators.rig_state``):
-    the rows then predict field + J_θ θ, linear in θ (P,)."""
+    the rows then predict field + J_θ θ, linear in θ (P,).
+    gyro_bias: None, or (key, S_rot, S_pos, reference) with ``gyro_bias_sensitivity``'s S: the gyro
+    bias δb (rad/s, sensor frame) beyond the one the offsets were integrated with turns and moves each
+    configuration's pose to first order (Dᵢ → Exp(S_rot δb) Dᵢ, cᵢ → cᵢ + S_pos δb), chained through
+    the rows' pose Jacobian at each linearization. reference None: the key is a Vector3 δb; else the
+    ConstantBias the offsets used, and the key is the graph's ConstantBias (δb = its gyroscope − the
+    reference's), so a block's offsets follow the bias the IMU chain estimates after it was added."""
     measured = np.array(block.mag, dtype=float)
     epm_position, epm_axis = np.array(block.epm_position, dtype=float), np.array(block.epm_axis, dtype=float)
     epm_moment = np.array(epm_moment, dtype=float)
@@ -190,8 +225,18 @@ def moving_block_factor(pose_key, velocity_key, block, offsets, epm_moment, nois
         J_rig = np.array(rig_errors[1], dtype=float)
         if J_rig.shape[0] != rows:
             raise ValueError(f"rig-error rows have shape {J_rig.shape}, expected ({rows}, P)")
+    if gyro_bias is not None:
+        keys.append(gyro_bias[0])
+        S_rot, S_pos = (np.array(S, dtype=float) for S in gyro_bias[1:3])
+        reference = gyro_bias[3] if len(gyro_bias) > 3 else None
     spec = kernel_spec(field_model)
     last = LastLinearization()
+
+    def bias_rows(J_pose):
+        """(3k, 3): the rows' change per rad/s of δb, from the pose Jacobian (k, 3, 6) (the key's
+        rotation columns also move cᵢ, which a turn of Dᵢ alone does not: hence the [cᵢ]× term)."""
+        J_rotation, J_translation = J_pose[..., :3], J_pose[..., 3:]
+        return ((J_rotation + J_translation @ hat(c)) @ S_rot + J_translation @ S_pos).reshape(rows, 3)
 
     def linearized(R, p, v):
         if spec is not None:
@@ -207,21 +252,30 @@ def moving_block_factor(pose_key, velocity_key, block, offsets, epm_moment, nois
             J_vD = J_v @ D_T
             J_pose = np.concatenate([J_w @ D_T - J_vD @ hat(c), J_vD], axis=-1)
             J_velocity = -tau[:, None, None] * (J_v @ np.swapaxes(Ri, -1, -2))
-        return (field - measured).ravel(), J_pose.reshape(rows, 6), J_velocity.reshape(rows, 3)
+        J_bias = None if gyro_bias is None else bias_rows(J_pose)
+        return (field - measured).ravel(), J_pose.reshape(rows, 6), J_velocity.reshape(rows, 3), J_bias
 
     def error(this, values, H):
         keys = this.keys()
         R, p, pose = pose_point(values.atPose3(keys[0]))
         v = np.asarray(values.atVector(keys[1]), dtype=float)
         point = np.concatenate([pose, v])
-        residual, J_pose, J_velocity = last.at(point, lambda: linearized(R, p, v))
+        residual, J_pose, J_velocity, J_bias = last.at(point, lambda: linearized(R, p, v))
+        linear = []  # terms linear in their keys: (rows' Jacobian on the key's tangent, key index, value)
         if rig_errors is not None:
-            residual = residual + J_rig @ values.atVector(keys[2])
+            linear.append((J_rig, 2, values.atVector(keys[2])))
+        if gyro_bias is not None and reference is None:
+            linear.append((J_bias, len(keys) - 1, values.atVector(keys[-1])))
+        elif gyro_bias is not None:  # ConstantBias tangent: [accelerometer, gyroscope]
+            delta = values.atConstantBias(keys[-1]).gyroscope() - reference.gyroscope()
+            linear.append((np.hstack([np.zeros((rows, 3)), J_bias]), len(keys) - 1, np.concatenate([np.zeros(3), delta])))
+        for J, _, value in linear:
+            residual = residual + J @ value
         if H is not None:
             _fill_jacobian(H, J_pose, rows)
             _fill_jacobian(H, J_velocity, rows, 3, index=1)
-            if rig_errors is not None:
-                _fill_jacobian(H, J_rig, rows, J_rig.shape[1], index=2)
+            for J, index, _ in linear:
+                _fill_jacobian(H, J, rows, J.shape[1], index=index)
         return residual
 
     return gtsam.CustomFactor(noise, keys, error)

@@ -61,7 +61,8 @@ import numpy as np
 from magfg.estimators.blocks import BlockBuilder
 from magfg.estimators.imu import bias_prior_sigmas, preintegrate, preintegration_params
 from magfg.estimators.motion import (REST_PROCESS_NOISE_SCALE, REST_WINDOW, RestDetector, block_at_rest,
-                                     compile_kernels, constant_velocity_factor, imu_testable, in_block_offsets, moving_block_factor,
+                                     compile_kernels, constant_velocity_factor, gyro_bias_sensitivity, imu_testable,
+                                     in_block_offsets, moving_block_factor,
                                      resolve_motion_model)
 from factors.compiled_rows import warm_up_configuration
 from factors.gtsam_factors import gravity_factor, noise_model
@@ -361,8 +362,13 @@ class FixedLagLocalizer:
             if block.n_configurations:
                 offsets = in_block_offsets(block, self.rig.gravity_world, self._bias, with_imu=imu_link)
                 sigmas = noise_model(self.noise.field_sigmas(block.mag).ravel(), self.settings.robust)
+                # the offsets follow the chain's gyro bias estimate (first order) after the block is added; a
+                # graph's first block has no chain to estimate it (there the key would only loosen the pose)
+                gyro_bias = ((bias_key, *gyro_bias_sensitivity(block, self.rig.gravity_world, self._bias), self._bias)
+                             if imu_link and previous is not None else None)
                 factors.append(moving_block_factor(key, velocity_key, block, offsets, self.epm_moment, sigmas,
-                                                   self.rig.field_model, self._rig_errors(block, index, initial_pose)))
+                                                   self.rig.field_model, self._rig_errors(block, index, initial_pose),
+                                                   gyro_bias))
             # the accelerometer as gravity: without IMU factors, or on a graph's first key unless it is
             # seen moving (no IMU factor holds its readings yet; the initializer assumed rest too)
             if block.accel_count and (not imu_link or (previous is None and self.at_rest is not False)):
@@ -490,6 +496,8 @@ class FixedLagLocalizer:
                 values.insert(key, value)
         if self._rig_key is not None and self._rig_key.in_graph:
             values.insert(self._rig_key.key, self._smoother.calculateEstimateVector(self._rig_key.key))
+        if self.motion_model == "imu":
+            values.insert(self._bias_key(self._last_key), self._bias)
         rows = sum(f.dim() for f in self._newest_factors)
         return 2.0 * sum(f.error(values) for f in self._newest_factors), rows
 
