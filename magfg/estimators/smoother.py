@@ -91,7 +91,10 @@ class SmootherSettings:
     robust: str | None = None  # None, "huber" or "cauchy"
     process_noise_scale: float = 1.0  # × the paper's Qn density
     init_window: float = 4.0  # s of most recent blocks given to the initializer
-    moving_init_window: float = 0.8  # s, the same while the IMU says the sensor moves (the window's motion is modelled)
+    # s, the same while the IMU says the sensor moves (the window's motion is modelled). 1.2 s since the
+    # window's gyro bias is a key (10 mm/s: 36 -> 37 of 40 runs tracked; 5 and 20 mm/s one run more of
+    # 20); before, the bias' unmodelled gravity leak, growing as τ³, made longer windows no better.
+    moving_init_window: float = 1.2
     lost_reduced_chi2: float = MAX_REDUCED_CHI2  # a block fitting worse than this is an outlier ...
     lost_after: int = 3  # ... and this many in a row mean the track is lost
     relinearize_threshold: float = 1e-3  # m, iSAM2's for positions and the other keys' base (_relinearize_thresholds)
