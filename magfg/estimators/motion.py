@@ -233,10 +233,18 @@ def moving_block_factor(pose_key, velocity_key, block, offsets, epm_moment, nois
     last = LastLinearization()
 
     def bias_rows(J_pose):
-        """(3k, 3): the rows' change per rad/s of δb, from the pose Jacobian (k, 3, 6) (the key's
-        rotation columns also move cᵢ, which a turn of Dᵢ alone does not: hence the [cᵢ]× term)."""
+        """The rows' Jacobian on the gyro-bias key's tangent, (3k, 3), or (3k, 6) for a ConstantBias
+        ([accelerometer, gyroscope]), from the pose Jacobian (k, 3, 6) (the key's rotation columns
+        also move cᵢ, which a turn of Dᵢ alone does not: hence the [cᵢ]× term)."""
         J_rotation, J_translation = J_pose[..., :3], J_pose[..., 3:]
-        return ((J_rotation + J_translation @ hat(c)) @ S_rot + J_translation @ S_pos).reshape(rows, 3)
+        J = ((J_rotation + J_translation @ hat(c)) @ S_rot + J_translation @ S_pos).reshape(rows, 3)
+        return J if reference is None else np.hstack([np.zeros((rows, 3)), J])
+
+    def bias_delta(values):
+        """δb on the key's tangent: the Vector3 itself, or [0, gyroscope − the reference's]."""
+        if reference is None:
+            return values.atVector(keys[-1])
+        return np.concatenate([np.zeros(3), values.atConstantBias(keys[-1]).gyroscope() - reference.gyroscope()])
 
     def linearized(R, p, v):
         if spec is not None:
@@ -264,11 +272,8 @@ def moving_block_factor(pose_key, velocity_key, block, offsets, epm_moment, nois
         linear = []  # terms linear in their keys: (rows' Jacobian on the key's tangent, key index, value)
         if rig_errors is not None:
             linear.append((J_rig, 2, values.atVector(keys[2])))
-        if gyro_bias is not None and reference is None:
-            linear.append((J_bias, len(keys) - 1, values.atVector(keys[-1])))
-        elif gyro_bias is not None:  # ConstantBias tangent: [accelerometer, gyroscope]
-            delta = values.atConstantBias(keys[-1]).gyroscope() - reference.gyroscope()
-            linear.append((np.hstack([np.zeros((rows, 3)), J_bias]), len(keys) - 1, np.concatenate([np.zeros(3), delta])))
+        if gyro_bias is not None:
+            linear.append((J_bias, len(keys) - 1, bias_delta(values)))
         for J, _, value in linear:
             residual = residual + J @ value
         if H is not None:
