@@ -86,6 +86,9 @@ START_PRIOR_SCALE = 10.0  # × the σ of a moving fix, as the first key's prior
 @dataclass(frozen=True)
 class SmootherSettings:
     lag: float = 2.0  # s of block keys kept in the smoother
+    # s: the keys older than the lag are marginalized in steps of this many seconds (every key is held
+    # for lag to lag + marginalize_every s; 0: at every update). FixedLagLocalizer._smoother_stamps says why.
+    marginalize_every: float = 1.0
     stacked: bool = True  # one vectorized factor per block (else one per configuration)
     with_norm: bool = False  # add the paper's field-norm rows
     robust: str | None = None  # None, "huber" or "cauchy"
@@ -132,6 +135,8 @@ class FixedLagLocalizer:
             settings = replace(settings, lag=float(lag))
         if settings.lag <= 0:
             raise ValueError(f"lag must be positive seconds, got {settings.lag}")
+        if settings.marginalize_every < 0:
+            raise ValueError(f"marginalize_every must be 0 or positive seconds, got {settings.marginalize_every}")
         self.settings = settings
         if settings.self_calibrate:
             require_params(rig)
@@ -311,7 +316,7 @@ class FixedLagLocalizer:
         stamps = {}
         for block in blocks:
             initial_pose = self._add_block(block, graph, values, stamps, initial_pose)
-        self._smoother.update(graph, values, stamps)
+        self._smoother.update(graph, values, self._smoother_stamps(stamps))
         self._converge_young_graph()
         self._last_pose = self._smoother.calculateEstimatePose3(self._last_key)
         if self.motion_model != "random_walk":
@@ -336,6 +341,22 @@ class FixedLagLocalizer:
         return Estimate(t=self._last_t, rotation=self._last_pose.rotation().matrix(),
                         position=np.asarray(self._last_pose.translation()), covariance=covariance,
                         quality=quality, reason=reason)
+
+    def _smoother_stamps(self, stamps):
+        """The keys' timestamps (s) for the fixed-lag smoother: floored to multiples of
+        ``marginalize_every``, so that keys leave the lag in steps of that many seconds, not one at
+        every update. An update that marginalizes orders the Bayes tree with the marginalized keys
+        first and the others in any order (GTSAM's IncrementalFixedLagSmoother), which leaves the
+        newest key away from the root; the next updates then re-eliminate most of the tree, and
+        iSAM2 linearizes every factor anew (its batch step) at update after update (GTSAM issues
+        #1638, #1935). Measured on the observer study's quick smoother runs (6 per block size,
+        no gyro): python linearizations at every update / in steps of 1 s: 50,363 / 7,680 for
+        blocks of one sample (100 keys in the lag), 20,976 / 3,370 for blocks of 20; the final
+        errors the same to 10 µm."""
+        step = self.settings.marginalize_every
+        if step <= 0:
+            return stamps
+        return {key: step * np.floor(t / step) for key, t in stamps.items()}
 
     def _add_block(self, block, graph, values, stamps, initial_pose):
         """Add the block's key(s), its factors and its motion factors to the previous key to the
