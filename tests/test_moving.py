@@ -177,7 +177,7 @@ def test_the_rows_follow_the_gyro_bias_to_first_order(rig):
 
     exact, stale = rows(true_bias).unwhitenedError(values), rows(used).unwhitenedError(values)
     assert np.linalg.norm(exact - stale) > 1e-5  # T: far above the field noise
-    sensitivity = gyro_bias_sensitivity(window, rig.gravity_world, used)
+    sensitivity = gyro_bias_sensitivity(window, used)
     with_vector, with_bias = gtsam.Values(values), gtsam.Values(values)
     with_vector.insert(3, error)
     with_bias.insert(3, true_bias)

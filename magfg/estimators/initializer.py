@@ -299,7 +299,7 @@ class Search:
             window = self.window
             with_gyro = window.imu_ok and window.gyro is not None
             self.offsets = in_block_offsets(window, initializer.rig.gravity_world, bias, with_imu=with_gyro)
-            self.gyro_bias = gyro_bias_sensitivity(window, initializer.rig.gravity_world, bias) if with_gyro else None
+            self.gyro_bias = gyro_bias_sensitivity(window, bias) if with_gyro else None
             D = self.offsets[1]
             up = window.up_sensor
             if window.imu_ok and window.gyro is not None and len(D):

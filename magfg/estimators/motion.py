@@ -121,26 +121,44 @@ def _imu_offsets(t, gyro, accel, field_index, tau):
 GYRO_BIAS_STEP = 1e-4  # rad/s: the central difference of ``gyro_bias_sensitivity``
 
 
-def gyro_bias_sensitivity(block, gravity_world, bias=None):
+def gyro_bias_sensitivity(block, bias=None):
     """How the block's in-block offsets move with the gyro bias under them: S_rot (k, 3, 3), the
     change of Dᵢ as a rotation vector φᵢ (Dᵢ → Exp(φᵢ) Dᵢ, key frame) per rad/s of bias (sensor
     frame), and S_pos (k, 3, 3) m/(rad/s), the change of cᵢ; central differences of
-    ``in_block_offsets`` about ``bias``. A gyro bias error leaks gravity into the integrated
-    specific force, so cᵢ moves by about g δb τᵢ³/6 (4 mm at 0.3 °/s over 0.8 s), Dᵢ by δb τᵢ."""
+    ``in_block_offsets`` about ``bias`` (one compiled kernel runs the six integrations). A gyro bias
+    error leaks gravity into the integrated specific force, so cᵢ moves by about g δb τᵢ³/6 (4 mm at
+    0.3 °/s over 0.8 s), Dᵢ by δb τᵢ (the offsets' gravity term w does not depend on the bias)."""
     bias = bias or gtsam.imuBias.ConstantBias()
-    k = block.n_configurations
+    tau = block.t - block.t_field
+    return _bias_sensitivity(np.asarray(block.t_samples, dtype=float), np.asarray(block.gyro, dtype=float),
+                             np.asarray(bias.gyroscope(), dtype=float),
+                             np.asarray(block.accel - bias.accelerometer(), dtype=float),
+                             np.asarray(block.field_index, dtype=np.int64), np.asarray(tau, dtype=float),
+                             GYRO_BIAS_STEP)
+
+
+@numba.njit(cache=True)
+def _bias_sensitivity(t, gyro, gyro_bias, accel, field_index, tau, h):
+    """``gyro_bias_sensitivity``'s S_rot, S_pos from the raw gyro readings (n, 3) rad/s, the bias
+    estimate (3,) rad/s and the bias-corrected accel (n, 3) m/s²: ``_imu_offsets`` at the bias ± h
+    along each axis (readings minus (bias ± h), as ``in_block_offsets`` subtracts a bias)."""
+    k = field_index.shape[0]
     S_rot, S_pos = np.empty((k, 3, 3)), np.empty((k, 3, 3))
+    plus, minus = np.empty(3), np.empty(3)
     for j in range(3):
-        step = np.zeros(3)
-        step[j] = GYRO_BIAS_STEP
-        _, D_plus, c_plus, _ = in_block_offsets(block, gravity_world, gtsam.imuBias.ConstantBias(
-            bias.accelerometer(), bias.gyroscope() + step))
-        _, D_minus, c_minus, _ = in_block_offsets(block, gravity_world, gtsam.imuBias.ConstantBias(
-            bias.accelerometer(), bias.gyroscope() - step))
-        M = D_plus @ np.swapaxes(D_minus, -1, -2)  # a turn of 2e-4 rad: its log is vee(M − Mᵀ)/2 to 1e-8
-        S_rot[:, :, j] = np.stack([M[:, 2, 1] - M[:, 1, 2], M[:, 0, 2] - M[:, 2, 0], M[:, 1, 0] - M[:, 0, 1]],
-                                  axis=-1) / (4 * GYRO_BIAS_STEP)
-        S_pos[:, :, j] = (c_plus - c_minus) / (2 * GYRO_BIAS_STEP)
+        plus[:] = gyro_bias
+        minus[:] = gyro_bias
+        plus[j] = gyro_bias[j] + h
+        minus[j] = gyro_bias[j] - h
+        D_plus, c_plus = _imu_offsets(t, gyro - plus, accel, field_index, tau)
+        D_minus, c_minus = _imu_offsets(t, gyro - minus, accel, field_index, tau)
+        for q in range(k):
+            M = mat3(D_plus[q], D_minus[q].T.copy())  # a turn of 2h rad: its log is vee(M − Mᵀ)/2 to 1e-8
+            S_rot[q, 0, j] = (M[2, 1] - M[1, 2]) / (4 * h)
+            S_rot[q, 1, j] = (M[0, 2] - M[2, 0]) / (4 * h)
+            S_rot[q, 2, j] = (M[1, 0] - M[0, 1]) / (4 * h)
+            for a in range(3):
+                S_pos[q, a, j] = (c_plus[q, a] - c_minus[q, a]) / (2 * h)
     return S_rot, S_pos
 
 
@@ -185,8 +203,9 @@ def _moving_rows(R, p, v, tau, D, c, w, epm_position, epm_axis, epm_moment, kind
 
 def compile_kernels(field_model, epm_position, epm_axis, epm_moment, gravity_world):
     """Linearize a moving-block factor once on a two-sample block (epm_position, epm_axis (m, 3)
-    world, away from the origin), with and without IMU offsets, so that numba compiles the kernels
-    for the argument types a smoother passes, before any data arrive."""
+    world, away from the origin), with and without IMU offsets, and take its gyro-bias sensitivity,
+    so that numba compiles the kernels for the argument types a smoother passes, before any data
+    arrive."""
     block = Block(t=0.02, mag=np.zeros((2, 3)), epm_position=np.tile(epm_position, (2, 1, 1)),
                   epm_axis=np.tile(epm_axis, (2, 1, 1)), up_sensor=None, accel_count=0, received=2,
                   t_samples=np.array([0.0, 0.02]), accel=np.tile([0.0, 0.0, 9.81], (2, 1)), gyro=np.zeros((2, 3)),
@@ -198,6 +217,7 @@ def compile_kernels(field_model, epm_position, epm_axis, epm_moment, gravity_wor
         offsets = in_block_offsets(block, gravity_world, with_imu=with_imu)
         moving_block_factor(0, 1, block, offsets, np.asarray(epm_moment, dtype=float),
                             gtsam.noiseModel.Unit.Create(6), field_model).linearize(values)
+    gyro_bias_sensitivity(block)
 
 
 def moving_block_factor(pose_key, velocity_key, block, offsets, epm_moment, noise, field_model, rig_errors=None,

@@ -388,7 +388,7 @@ class FixedLagLocalizer:
                 sigmas = noise_model(self.noise.field_sigmas(block.mag).ravel(), self.settings.robust)
                 # the offsets follow the chain's gyro bias estimate (first order) after the block is added; a
                 # graph's first block has no chain to estimate it (there the key would only loosen the pose)
-                gyro_bias = ((bias_key, *gyro_bias_sensitivity(block, self.rig.gravity_world, self._bias), self._bias)
+                gyro_bias = ((bias_key, *gyro_bias_sensitivity(block, self._bias), self._bias)
                              if imu_link and previous is not None else None)
                 factors.append(moving_block_factor(key, velocity_key, block, offsets, self.epm_moment, sigmas,
                                                    self.rig.field_model, self._rig_errors(block, index, initial_pose),
