@@ -510,18 +510,10 @@ class FixedLagLocalizer:
         return gtsam.symbol("b", gtsam.Symbol(pose_key).index())
 
     def _own_chi2(self):
-        """(χ², rows) of the newest block's own factors at its current estimate."""
-        values = gtsam.Values()
-        values.insert(self._last_key, self._last_pose)
-        if self.motion_model != "random_walk":
-            values.insert(self._velocity_key(self._last_key), self._last_velocity)
-        if self._calibration is not None:
-            for key, value in zip(self._calibration.keys, self._calibration.guess):
-                values.insert(key, value)
-        if self._rig_key is not None and self._rig_key.in_graph:
-            values.insert(self._rig_key.key, self._smoother.calculateEstimateVector(self._rig_key.key))
-        if self.motion_model == "imu":
-            values.insert(self._bias_key(self._last_key), self._bias)
+        """(χ², rows) of the newest block's own factors at the smoother's current estimate (all its
+        keys: building a Values of the block's keys by hand costs more, a ConstantBias insert alone
+        0.17 ms in GTSAM's Python overloads)."""
+        values = self._smoother.calculateEstimate()
         rows = sum(f.dim() for f in self._newest_factors)
         return 2.0 * sum(f.error(values) for f in self._newest_factors), rows
 
