@@ -79,6 +79,7 @@ from magfg.estimators.self_calibration import CalibrationChain, calibrated_block
 from magfg.core.sample import SampleAccount
 
 
+_EMPTY_IMU_WINDOW = (np.empty((0, 3)), np.empty((0, 3)))  # accel m/s², gyro rad/s (NaN: no reading), sensor frame
 BIAS_SETTLE = 2.0  # s of IMU chain after which the gyro bias counts as estimated (rest detector)
 START_PRIOR_SCALE = 10.0  # × the σ of a moving fix, as the first key's prior
 
@@ -182,7 +183,7 @@ class FixedLagLocalizer:
         self._start_prior = None  # a moving fix's weak pose prior on the first key (its window is left out of the graph)
         self._bias = gtsam.imuBias.ConstantBias()
         self._last_reading = None  # (t, gyro, accel) of the previous key's sample
-        self._imu_window = []  # the latest (accel, gyro) readings, for the rest detector
+        self._imu_window = _EMPTY_IMU_WINDOW  # the latest (accel, gyro) readings, for the rest detector
         self._newest_factors = []
         self._recent = []  # (t, rig_error_terms) of the blocks within the lag: the rig errors' share of the covariance
 
@@ -489,12 +490,14 @@ class FixedLagLocalizer:
     def _rest_verdict(self, block):
         """The rest detector on the latest ``REST_WINDOW`` (at least a block's) samples' IMU readings."""
         if not imu_testable(block):
-            self._imu_window = []
+            self._imu_window = _EMPTY_IMU_WINDOW
             return None
-        gyro = block.gyro if block.gyro is not None else [None] * len(block.accel)
-        self._imu_window = (self._imu_window + list(zip(block.accel, gyro)))[-max(REST_WINDOW, self.block):]
-        accel = np.array([a for a, _ in self._imu_window])
-        gyro = None if any(g is None for _, g in self._imu_window) else np.array([g for _, g in self._imu_window])
+        gyro = block.gyro if block.gyro is not None else np.full_like(block.accel, np.nan)
+        keep = max(REST_WINDOW, self.block)
+        self._imu_window = tuple(np.concatenate([old, new])[-keep:]
+                                 for old, new in zip(self._imu_window, (block.accel, gyro)))
+        accel, gyro = self._imu_window
+        gyro = None if np.isnan(gyro).any() else gyro  # a block without gyro readings in the window
         return self._rest.at_rest(accel, gyro, self._bias.gyroscope(), bias_known=not self._bias_unknown())
 
     def _bias_unknown(self):
