@@ -1,5 +1,6 @@
 """The appendable recording writer: flushed chunks that read back exactly, and a readable prefix after SIGKILL."""
 
+import dataclasses
 import os
 import signal
 import subprocess
@@ -73,6 +74,23 @@ def test_invalid_samples_are_refused_before_they_reach_the_file(tmp_path):
     check_prefix(read_recording(tmp_path / "rec.h5"), 2)
     with pytest.raises(ValueError, match="at least 1"):
         RecordingWriter(tmp_path / "x.h5", MOMENT, GRAVITY, chunk=0)
+
+
+def test_samples_without_gyro_write_no_gyro_dataset_and_a_mix_is_refused(tmp_path):
+    """A session without a gyroscope reads back without one (not as a sensor reading zero rate);
+    a gyro reading that appears or vanishes mid-session is an error naming the sample."""
+    path = tmp_path / "rec.h5"
+    with RecordingWriter(path, MOMENT, GRAVITY, chunk=3) as writer:
+        for i in range(5):
+            writer.append(dataclasses.replace(sample(i), gyro=None))
+        with pytest.raises(RecordingError, match=r"t = 0\.1 s has a gyro reading and the first sample did not"):
+            writer.append(sample(5))
+    recording = read_recording(path)
+    assert recording.gyro is None and recording.n_samples == 5
+    writer = RecordingWriter(tmp_path / "other.h5", MOMENT, GRAVITY)
+    writer.append(sample(0))
+    with pytest.raises(RecordingError, match="lacks a gyro reading and the first sample had one"):
+        writer.append(dataclasses.replace(sample(1), gyro=None))
 
 
 WRITER = """

@@ -8,7 +8,10 @@ killed before it leaves no file). Plain HDF5 (not SWMR, whose writer-open flag w
 make a killed writer's file unopenable without h5clear); HDF5 writes its metadata only
 when flushed, so between flushes the file on disk is the one of the last flush plus
 unreferenced bytes at its end. Each chunk is validated before it is written (shapes,
-finiteness, time order, units), so no invalid sample reaches the file.
+finiteness, time order, units), so no invalid sample reaches the file. The optional ``gyro``
+dataset is written when the samples carry gyro readings (the first sample decides); a sample
+that differs from the first in that is refused, since a missing reading written as zero would
+read back as a sensor that does not turn.
 """
 
 import h5py
@@ -41,9 +44,18 @@ class RecordingWriter:
         self._pending = []
         self._file = None
         self._last_t = -np.inf
+        self._has_gyro = None  # whether the samples carry gyro readings (set by the first sample)
 
     def append(self, sample):
-        """Add one sample; a full chunk is written and flushed. RecordingError if the chunk is invalid."""
+        """Add one sample; a full chunk is written and flushed. RecordingError if the chunk is invalid,
+        or if the sample has a gyro reading where the first had none, or the other way round."""
+        has_gyro = sample.gyro is not None
+        if self._has_gyro is None:
+            self._has_gyro = has_gyro
+        elif has_gyro != self._has_gyro:
+            raise RecordingError(f"{self.path}: the sample at t = {sample.t!r} s {'has' if has_gyro else 'lacks'} a gyro "
+                                 f"reading and the first sample {'did not' if has_gyro else 'had one'}; a recording's "
+                                 f"samples all carry one or none")
         self._pending.append(sample)
         if len(self._pending) >= self.chunk:
             self.flush()
@@ -57,7 +69,7 @@ class RecordingWriter:
             epm_position=np.array([s.epm_position for s in samples], dtype=float),
             epm_axis=np.array([s.epm_axis for s in samples], dtype=float),
             epm_moment=self.epm_moment, gravity=self.gravity,
-            gyro=np.array([np.zeros(3) if s.gyro is None else s.gyro for s in samples], dtype=float),
+            gyro=np.array([s.gyro for s in samples], dtype=float) if self._has_gyro else None,
             mag_saturated=np.array([bool(s.mag_saturated) for s in samples]),
             accel_saturated=np.array([bool(s.accel_saturated) for s in samples]),
         )
@@ -71,7 +83,7 @@ class RecordingWriter:
         return rec
 
     def _datasets(self, rec):
-        return {"t": rec.t, "accel": rec.accel, "mag": rec.mag, "gyro": rec.gyro,
+        return {"t": rec.t, "accel": rec.accel, "mag": rec.mag, **({} if rec.gyro is None else {"gyro": rec.gyro}),
                 "epm/position": rec.epm_position, "epm/axis": rec.epm_axis,
                 "flags/mag_saturated": rec.mag_saturated, "flags/accel_saturated": rec.accel_saturated,
                 **({} if rec.truth_position is None else
