@@ -8,7 +8,7 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from magfg.core.sample import SampleAccount
+from magfg.core.sample import GYRO_SATURATED, SampleAccount
 from magfg.estimators import outliers
 from magfg.estimators.blocks import blocks_of, make_block
 from magfg.estimators.ekf import PaperEKF
@@ -85,3 +85,21 @@ def test_an_all_zero_accelerometer_block_leaves_gravity_out_without_nan(rig, bas
     assert block.n_configurations == 20
     factors = block_factors(0, block, base.epm_moment, graph_noise(rig), rig.up_world, field_model=rig.field_model)
     assert [f.dim() for f in factors] == [60]  # the field rows only: no gravity factor
+
+
+def test_a_saturated_gyro_reading_keeps_its_block_out_of_the_imu_chain_and_is_counted(rig, base):
+    """A gyro reading at its rail is not integrated: its block is no IMU link (``imu_ok``), its field
+    is still used, and the sample is counted as used in part, in blocks_of and in the smoother."""
+    flags = np.zeros(base.n_samples, dtype=bool)
+    flags[[7, 45]] = True  # in blocks 0 and 2 of 20
+    recording = replace(base, gyro_saturated=flags)
+    account = SampleAccount()
+    blocks = blocks_of(recording, rig.block, account)
+    assert base.gyro is not None and all(b.imu_ok for b in blocks_of(base, rig.block))
+    assert [b.imu_ok for b in blocks] == [k not in (0, 2) for k in range(7)]
+    assert all(b.n_configurations == rig.block for b in blocks)
+    assert account.degraded.get(GYRO_SATURATED) == 2
+    smoother = FixedLagLocalizer(rig, recording.epm_moment)
+    for sample in recording.samples():
+        smoother.push(sample)
+    assert smoother.account.degraded == account.degraded and smoother.account.used == account.used

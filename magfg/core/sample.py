@@ -8,6 +8,9 @@ import numpy as np
 from magfg.core.estimate import Estimate
 
 
+GYRO_SATURATED = "gyroscope saturated (not integrated)"
+
+
 @dataclass
 class Sample:
     """Sensor readings and EPM poses at one instant.
@@ -25,6 +28,7 @@ class Sample:
     gyro: np.ndarray | None = None  # (3,) rad/s, sensor frame
     mag_saturated: bool = False
     accel_saturated: bool = False
+    gyro_saturated: bool = False
 
 
 @dataclass
@@ -41,21 +45,24 @@ class SampleAccount:
     degraded: dict = field(default_factory=dict)  # reason -> count of samples used in part
 
     def record(self, sample, verdict=None):
-        """Count a sample as received and used, or dropped, by ``verdict`` (its ``field`` and
-        ``accel`` reasons, None when usable: ``magfg.estimators.outliers.Verdict``); without
-        one, by the sample's saturation flags alone."""
+        """Count a sample as received and used, or dropped, by ``verdict`` (its ``field``, ``accel``
+        and ``gyro`` reasons, None when usable: ``magfg.estimators.outliers.Verdict``); without
+        one, by the sample's saturation flags alone. A used sample whose accelerometer or gyro
+        reading is not is counted under ``degraded`` too."""
         if verdict is None:
             field_reason = "magnetometer saturated" if sample.mag_saturated else None
-            accel_reason = "accelerometer saturated (field used, gravity not)" if sample.accel_saturated else None
+            partial = ["accelerometer saturated (field used, gravity not)" if sample.accel_saturated else None,
+                       GYRO_SATURATED if sample.gyro_saturated else None]
         else:
-            field_reason, accel_reason = verdict.field, verdict.accel
+            field_reason, partial = verdict.field, [verdict.accel, verdict.gyro]
         self.received += 1
         if field_reason is not None:
             self.drop(field_reason)
             return
         self.used += 1
-        if accel_reason is not None:
-            self.degrade(accel_reason)
+        for reason in partial:
+            if reason is not None:
+                self.degrade(reason)
 
     def drop(self, reason):
         self.dropped[reason] = self.dropped.get(reason, 0) + 1

@@ -29,8 +29,8 @@ class Block:
     For a motion model the block also keeps every received sample's time ``t_samples`` (n,) s,
     raw ``accel`` (n, 3) m/s² and ``gyro`` (n, 3) rad/s (sensor frame; None when any sample
     lacks a gyro reading), ``field_index`` (k,): which received sample each configuration is, and
-    ``imu_ok``: whether every sample's accelerometer reading passed the screen and its gyro reading
-    is finite (what an IMU chain may integrate).
+    ``imu_ok``: whether every sample's accelerometer and gyro readings passed the screen (finite,
+    not saturated: what an IMU chain may integrate).
     """
 
     t: float
@@ -75,6 +75,7 @@ class BlockBuilder:
     def __init__(self, screen, account=None):
         self.screen, self.account = screen, account
         self._samples, self._field_ok, self._accel_ok, self._dropped = [], [], [], {}
+        self._gyro_refused = 0  # samples whose gyro reading may not be integrated (saturated, non-finite)
 
     def __len__(self):
         return len(self._samples)
@@ -91,6 +92,7 @@ class BlockBuilder:
             self._dropped[verdict.field] = self._dropped.get(verdict.field, 0) + 1
         if verdict.accel is None:
             self._accel_ok.append(sample.accel)
+        self._gyro_refused += verdict.gyro is not None
 
     def build(self):
         """The ``Block`` of the samples added since the last build (at least one)."""
@@ -112,9 +114,10 @@ class BlockBuilder:
             accel=np.array([s.accel for s in samples], dtype=float),
             gyro=gyro,
             field_index=np.array(self._field_ok, dtype=int),
-            imu_ok=gyro is not None and len(accel_ok) == len(samples) and bool(np.all(np.isfinite(gyro))),
+            imu_ok=gyro is not None and len(accel_ok) == len(samples) and not self._gyro_refused,
         )
         self._samples, self._field_ok, self._accel_ok, self._dropped = [], [], [], {}
+        self._gyro_refused = 0
         return block
 
 

@@ -29,6 +29,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from magfg.core.sample import GYRO_SATURATED
+
 NON_FINITE = "outlier: non-finite value"
 FIELD_BEYOND_RANGE = "outlier: field beyond the magnetometer range"
 EPM_IN_WORKSPACE = "outlier: EPM position inside the workspace (arm dropout)"
@@ -54,10 +56,12 @@ REANCHOR_SAMPLES = 10  # consecutive mutually consistent samples that replace th
 
 @dataclass
 class Verdict:
-    """Why a sample's field configuration / accelerometer reading is unusable (None: usable)."""
+    """Why a sample's field configuration / accelerometer reading / gyro reading is unusable (None:
+    usable, or no gyro reading at all)."""
 
     field: str | None = None
     accel: str | None = None
+    gyro: str | None = None
 
 
 class _JumpTest:
@@ -119,7 +123,8 @@ class SampleScreen:
 
         ``epm_reverted``: the sample lies inside an EPM step that is undone later (``magfg.estimators.epm_steps``).
         """
-        return Verdict(field=self._field_reason(sample, epm_reverted), accel=self._accel_reason(sample))
+        return Verdict(field=self._field_reason(sample, epm_reverted), accel=self._accel_reason(sample),
+                       gyro=_gyro_reason(sample))
 
     def _field_reason(self, s, epm_reverted):
         mag = np.asarray(s.mag, dtype=float).tolist()
@@ -152,6 +157,15 @@ class SampleScreen:
         if abs(math.hypot(*accel) - self.gravity) > ACCEL_TOLERANCE * self.gravity:
             return ACCEL_NOT_GRAVITY
         return None
+
+
+def _gyro_reason(s):
+    """Why the sample's gyro reading may not be integrated (None: it may, or there is none)."""
+    if s.gyro is None:
+        return None
+    if not _finite(np.asarray(s.gyro, dtype=float).tolist()):
+        return NON_FINITE
+    return GYRO_SATURATED if s.gyro_saturated else None
 
 
 def _finite(values):

@@ -87,7 +87,7 @@ class Recording:
         """Iterate the recording as ``Sample`` objects, in time order."""
         from magfg.core.sample import Sample  # here, not at the top: it pulls in scipy, which `magfg info` need not load
 
-        mag_sat, acc_sat = self.flags("mag_saturated"), self.flags("accel_saturated")
+        mag_sat, acc_sat, gyro_sat = (self.flags(name) for name in _FLAG_FIELDS)
         for i in range(self.n_samples):
             yield Sample(
                 t=float(self.t[i]),
@@ -98,6 +98,7 @@ class Recording:
                 gyro=None if self.gyro is None else self.gyro[i],
                 mag_saturated=bool(mag_sat[i]),
                 accel_saturated=bool(acc_sat[i]),
+                gyro_saturated=bool(gyro_sat[i]),
             )
 
 

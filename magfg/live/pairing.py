@@ -158,7 +158,8 @@ class Pairer:
             entry[1] = True
         self._imus.remove(imu)
         return [Sample(t=mag.t, accel=imu.accel_mps2, mag=mag.field_T, epm_position=position, epm_axis=axis,
-                       gyro=imu.gyro_radps, mag_saturated=mag.saturated, accel_saturated=imu.accel_saturated)]
+                       gyro=imu.gyro_radps, mag_saturated=mag.saturated, accel_saturated=imu.accel_saturated,
+                       gyro_saturated=imu.gyro_saturated)]
 
     def _prune(self, earliest_anchor):
         """Settle readings no anchor at or after ``earliest_anchor`` (s) can use."""

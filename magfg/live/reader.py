@@ -97,7 +97,8 @@ class _DriverSensors:
         period = 1.0 / self.rate
         next_tick = self.clock()
         while not stop.is_set() and self.clock() < t_end:
-            yield IMU, self._attempt(self.imu, lambda s: ImuReading(s.t, s.accel_mps2, s.gyro_radps, s.accel_saturated))
+            yield IMU, self._attempt(self.imu, lambda s: ImuReading(s.t, s.accel_mps2, s.gyro_radps,
+                                                                    s.accel_saturated, s.gyro_saturated))
             yield MAGNETOMETER, self._attempt(self.mag, lambda s: MagReading(s.t, s.field_T, s.saturated))
             next_tick += period
             delay = next_tick - self.clock()
@@ -179,7 +180,7 @@ class _Replay:
                 if self._wait(stop, delay):
                     return
             gyro = None if s.gyro is None else s.gyro[i]  # a recording without a gyroscope replays none
-            yield IMU, ImuReading(float(t), s.accel[i], gyro, bool(s.accel_saturated[i]))
+            yield IMU, ImuReading(float(t), s.accel[i], gyro, bool(s.accel_saturated[i]), bool(s.gyro_saturated[i]))
             yield MAGNETOMETER, MagReading(float(t), s.mag[i], bool(s.mag_saturated[i]))
 
     def faults(self):
@@ -194,7 +195,7 @@ class _Replay:
 
 @dataclass(frozen=True)
 class ReplayedSensors:
-    """A recording's accelerometer and magnetometer readings replayed in real time (arrays as in ``Recording``)."""
+    """A recording's IMU and magnetometer readings replayed in real time (arrays as in ``Recording``)."""
 
     t: np.ndarray
     accel: np.ndarray
@@ -202,11 +203,12 @@ class ReplayedSensors:
     gyro: np.ndarray | None
     mag_saturated: np.ndarray
     accel_saturated: np.ndarray
+    gyro_saturated: np.ndarray
 
     @classmethod
     def of(cls, recording):
-        return cls(recording.t, recording.accel, recording.mag, recording.gyro,
-                   recording.flags("mag_saturated"), recording.flags("accel_saturated"))
+        return cls(recording.t, recording.accel, recording.mag, recording.gyro, recording.flags("mag_saturated"),
+                   recording.flags("accel_saturated"), recording.flags("gyro_saturated"))
 
     def open(self, clock=None):
         return _Replay(self, clock)

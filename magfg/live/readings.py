@@ -31,6 +31,7 @@ class ImuReading:
     accel_mps2: np.ndarray
     gyro_radps: np.ndarray | None
     accel_saturated: bool
+    gyro_saturated: bool = False
 
 
 @dataclass(frozen=True)
