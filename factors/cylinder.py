@@ -28,9 +28,11 @@ so loses about log10((r/R)³) digits far away (against 50-digit arithmetic on th
 
 Implementation: one numba kernel (compiled on first use, cached on disk) loops over the
 (point, EPM) pairs, each cel stopping at its own kc's step count (a magnet's two ends in
-step); numpy only broadcasts the inputs before it (as views: EPM states shared by many
-points are not copied, and the kernel works out their constants once) and Python raises
-the errors after it.
+step) and sums each point's field and gradient in scalars, not in scratch arrays; numpy
+only broadcasts the inputs before it (as views: EPM states shared by many points are not
+copied, and the kernel works out their constants once) and Python raises the errors after
+it. The kernels use numba's numpy error model (no zero-divisor checks): outside the
+magnet no divisor is zero.
 """
 
 import math
@@ -54,7 +56,7 @@ class InsideMagnetError(SingularFieldError):
     """The field was asked for inside, on or within SURFACE_MARGIN of a cylindrical magnet."""
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, error_model="numpy")
 def _cel_start(kc, q2):
     """Bulirsch's cel (1969) after its first step, done analytically: the state that ``_cel_step``
     advances, (more steps?, em, qc, e, the P and Q channels' shared p, a_P, b_P, a_Q, b_Q, a_G,
@@ -65,7 +67,7 @@ def _cel_start(kc, q2):
     return more, em, qc, qc * em, em, 0.0, -2.0 / em, 1.0, 2.0 * kc, 1.0, 2.0, kc + q2, 1
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, error_model="numpy")
 def _cel_step(state, q2):
     """One more Bulirsch step of the three channels and their shared AGM of (1, kc); it is the last
     one (more = False) if the AGM's relative gap before it was below CEL_TOLERANCE."""
@@ -84,7 +86,7 @@ def _cel_step(state, q2):
     return more, em, qc, e, p, a_p, b_p, a_q, b_q, a_g, b_g, p_g, steps + 1
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, error_model="numpy")
 def _cel_values(state, q):
     """P, Q and G from the state of the last step."""
     _, em, _, _, p, a_p, b_p, a_q, b_q, a_g, b_g, p_g, _ = state
@@ -94,7 +96,7 @@ def _cel_values(state, q):
             half_pi * (q * b_g + a_g * em) / (em * (q * em + p_g)))
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, error_model="numpy")
 def _cel(kc, q):
     """P = cel(kc, 1, 1, −1)/k², Q = cel(kc, 1, 1, 0) and G = q·cel(kc, q², 0, 1) at one kc and q ≥ 0,
     and the number of Bulirsch steps taken.
@@ -114,7 +116,7 @@ def _cel(kc, q):
     return _cel_values(state, q) + (state[-1],)
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, error_model="numpy")
 def _cel_pair(kc_top, kc_bottom, q):
     """P, Q and G of ``_cel`` at two kc sharing q (a magnet's two ends), bit for bit, their steps
     interleaved so that the two chains of dependent divisions and square roots overlap."""
@@ -128,7 +130,7 @@ def _cel_pair(kc_top, kc_bottom, q):
     return _cel_values(top, q), _cel_values(bottom, q)
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, error_model="numpy")
 def _cel_channels(kc, q):
     """P, Q, G and the step count of ``_cel`` over flat arrays kc and q (four flat arrays)."""
     P, Q, G = np.empty(kc.size), np.empty(kc.size), np.empty(kc.size)
@@ -138,7 +140,7 @@ def _cel_channels(kc, q):
     return P, Q, G, steps
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, error_model="numpy")
 def _end(rho, zeta):
     """One end's ζ, D = (1 + ρ)² + ζ², D' = (1 − ρ)² + ζ², √D and kc = √(D'/D) (lengths in radii)."""
     zeta2 = zeta * zeta
@@ -148,7 +150,7 @@ def _end(rho, zeta):
     return zeta, d_plus, d_minus, root, math.sqrt(d_minus) / root
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, error_model="numpy")
 def _axial_field(rho, z, h, with_gradient):
     """B_ρ/ρ, B_z, ∂_z B_ρ, ∂_z B_z at one ρ ≥ 0 and z (radii; h the half-length in radii),
     in units J and J/R (the last two 0 unless ``with_gradient``), and whether cel met a
@@ -172,7 +174,7 @@ def _axial_field(rho, z, h, with_gradient):
             dz_bz / math.pi, math.isfinite(top[4]) and math.isfinite(bottom[4]))
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, error_model="numpy")
 def _magnet_table(epm_axis, epm_moment, radius, length):
     """Per magnet: unit axis, R (m), h = L/(2R) (radii), J = μ0 m / (π R² L) (T) and J/R (T/m), as
     (A or 1, B or 1, m, 7), and whether every axis is non-zero (arguments as ``_field_kernel``).
@@ -201,7 +203,7 @@ def _magnet_table(epm_axis, epm_moment, radius, length):
     return table, True
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, error_model="numpy")
 def _field_kernel(position, epm_position, epm_axis, epm_moment, radius, length, with_gradient=True):
     """Summed field and gradient of (point, EPM) pairs over a 2-D batch (A, B), skipping pairs inside a magnet.
 
@@ -213,32 +215,29 @@ def _field_kernel(position, epm_position, epm_axis, epm_moment, radius, length, 
     ρ, z, h in radii), and a status code (_OK, _ZERO_AXIS, _NON_FINITE).
     """
     n_a, n_b, m = epm_moment.shape
-    field = np.zeros((n_a, n_b, 3))
-    gradient = np.zeros((n_a, n_b, 3, 3) if with_gradient else (0, 0, 3, 3))
+    gradient_shape = (n_a, n_b, 3, 3) if with_gradient else (0, 0, 3, 3)
     inside = np.zeros((n_a, n_b), dtype=np.bool_)
     first_inside = np.zeros(4)
     status = _OK
     table, axes_ok = _magnet_table(epm_axis, epm_moment, radius, length)
     if not axes_ok:
-        return field, gradient, inside, first_inside, _ZERO_AXIS
+        return np.zeros((n_a, n_b, 3)), np.zeros(gradient_shape), inside, first_inside, _ZERO_AXIS
+    field, gradient = np.empty((n_a, n_b, 3)), np.empty(gradient_shape)  # every point's entries are set below
     a_step, b_step = int(table.shape[0] > 1), int(table.shape[1] > 1)  # 0: that axis of the table is shared
-    r, w, u = np.empty(3), np.empty(3), np.zeros((3, 3))
     for i in range(n_a * n_b):
         a, b = divmod(i, n_b)
-        u[:] = 0.0
-        trace_part = 0.0
+        f0 = f1 = f2 = 0.0  # the sums, in scalars: field, U (below) and the trace part
+        u00 = u01 = u02 = u10 = u11 = u12 = u20 = u21 = u22 = trace_part = 0.0
         for j in range(m):
-            magnet = table[a * a_step, b * b_step, j]
-            axis, R, h, polarization, scale = magnet[:3], magnet[3], magnet[4], magnet[5], magnet[6]
-            z = 0.0
-            for k in range(3):
-                r[k] = (position[a, b, k] - epm_position[a, b, j, k]) / R
-                z += r[k] * axis[k]
-            rho2 = 0.0
-            for k in range(3):
-                w[k] = r[k] - z * axis[k]  # the ρ vector (radii), made ρ̂ below
-                rho2 += w[k] * w[k]
-            rho = math.sqrt(rho2)
+            ta, tb = a * a_step, b * b_step
+            a0, a1, a2 = table[ta, tb, j, 0], table[ta, tb, j, 1], table[ta, tb, j, 2]  # unit axis
+            R, h = table[ta, tb, j, 3], table[ta, tb, j, 4]
+            r0 = (position[a, b, 0] - epm_position[a, b, j, 0]) / R
+            r1 = (position[a, b, 1] - epm_position[a, b, j, 1]) / R
+            r2 = (position[a, b, 2] - epm_position[a, b, j, 2]) / R
+            z = 0.0 + r0 * a0 + r1 * a1 + r2 * a2
+            w0, w1, w2 = r0 - z * a0, r1 - z * a1, r2 - z * a2  # the ρ vector (radii), made ρ̂ below
+            rho = math.sqrt(0.0 + w0 * w0 + w1 * w1 + w2 * w2)
             if rho <= 1.0 + SURFACE_MARGIN and abs(z) <= h + SURFACE_MARGIN:
                 if first_inside[0] == 0.0:
                     first_inside[1], first_inside[2], first_inside[3] = rho, z, h
@@ -248,29 +247,39 @@ def _field_kernel(position, epm_position, epm_axis, epm_moment, radius, length, 
             br_over_rho, bz, dz_br, dz_bz, finite = _axial_field(rho, z, h, with_gradient)
             if not finite:
                 status = _NON_FINITE
-            for k in range(3):
-                field[a, b, k] += polarization * (br_over_rho * w[k] + bz * axis[k])
+            polarization = table[ta, tb, j, 5]
+            f0 += polarization * (br_over_rho * w0 + bz * a0)
+            f1 += polarization * (br_over_rho * w1 + bz * a1)
+            f2 += polarization * (br_over_rho * w2 + bz * a2)
             if not with_gradient:
                 continue
             # dB/dp = (J/R) [B_ρ/ρ I + (∂zBz − B_ρ/ρ) a aᵀ + (∂ρBρ − B_ρ/ρ) w wᵀ + ∂zBρ (w aᵀ + a wᵀ)],
             # w = ρ̂, ∂ρBρ = −∂zBz − B_ρ/ρ; summed as U + Uᵀ + c I with
             # U = a (½α a + ∂zBρ w)ᵀ + w (½β w)ᵀ, exactly symmetric.
+            scale = table[ta, tb, j, 6]
             inv_rho = 1.0 / max(rho, 1e-300)  # w = ρ̂, or a vector no longer than 1 on the axis
-            for k in range(3):
-                w[k] *= inv_rho
+            w0, w1, w2 = w0 * inv_rho, w1 * inv_rho, w2 * inv_rho
             half_alpha = 0.5 * scale * (dz_bz - br_over_rho)
             half_beta = 0.5 * scale * (-dz_bz - 2.0 * br_over_rho)
             along = scale * dz_br
-            for k in range(3):
-                for l in range(3):
-                    u[k, l] += axis[k] * (half_alpha * axis[l] + along * w[l]) + w[k] * half_beta * w[l]
+            c0, c1, c2 = half_alpha * a0 + along * w0, half_alpha * a1 + along * w1, half_alpha * a2 + along * w2
+            v0, v1, v2 = w0 * half_beta, w1 * half_beta, w2 * half_beta
+            u00 += a0 * c0 + v0 * w0
+            u01 += a0 * c1 + v0 * w1
+            u02 += a0 * c2 + v0 * w2
+            u10 += a1 * c0 + v1 * w0
+            u11 += a1 * c1 + v1 * w1
+            u12 += a1 * c2 + v1 * w2
+            u20 += a2 * c0 + v2 * w0
+            u21 += a2 * c1 + v2 * w1
+            u22 += a2 * c2 + v2 * w2
             trace_part += scale * br_over_rho
+        field[a, b, 0], field[a, b, 1], field[a, b, 2] = f0, f1, f2
         if not with_gradient:
             continue
-        for k in range(3):
-            for l in range(3):
-                gradient[a, b, k, l] = u[k, l] + u[l, k]
-            gradient[a, b, k, k] += trace_part
+        gradient[a, b, 0, 0], gradient[a, b, 0, 1], gradient[a, b, 0, 2] = u00 + u00 + trace_part, u01 + u10, u02 + u20
+        gradient[a, b, 1, 0], gradient[a, b, 1, 1], gradient[a, b, 1, 2] = u10 + u01, u11 + u11 + trace_part, u12 + u21
+        gradient[a, b, 2, 0], gradient[a, b, 2, 1], gradient[a, b, 2, 2] = u20 + u02, u21 + u12, u22 + u22 + trace_part
     return field, gradient, inside, first_inside, status
 
 
