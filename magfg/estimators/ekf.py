@@ -44,23 +44,26 @@ def paper_covariances(ekf_params):
 
 
 @numba.njit(cache=True, error_model="numpy", inline="always")
-def _accumulate(information, gradient, H, residual, weight, rows):
+def _accumulate(information, gradient, H, residual, weight, rows, WH):
     """Add ``rows`` rows of H (4, 6) with residuals ỹ and weights R⁻¹ (4,): Λ += Hᵀ W H (upper
-    triangle), g += Hᵀ W ỹ. Returns their χ² terms Σ w ỹ².
+    triangle), g += Hᵀ W ỹ. Returns their χ² terms Σ w ỹ². WH (4, 6) is scratch.
 
-    Each entry of Λ takes the rows' sum in one go, one memory update per entry and call."""
+    Each entry of Λ takes the rows' sum in one go, one memory update per entry and call; the
+    products w·H[r, a] are formed once per row and column (into WH) and reused for every entry."""
     chi2 = 0.0
     for r in range(rows):
         chi2 += weight[r] * residual[r] * residual[r]
+        for a in range(6):
+            WH[r, a] = weight[r] * H[r, a]
     for a in range(6):
         t = 0.0
         for r in range(rows):
-            t += weight[r] * H[r, a] * residual[r]
+            t += WH[r, a] * residual[r]
         gradient[a] += t
         for b in range(a, 6):
             t = 0.0
             for r in range(rows):
-                t += weight[r] * H[r, a] * H[r, b]
+                t += WH[r, a] * H[r, b]
             information[a, b] += t
     return chi2
 
@@ -158,6 +161,18 @@ def _hat_rows(H, x, first):
     H[first + 2, 0], H[first + 2, 1], H[first + 2, 2] = -x[1], x[0], 0.0
 
 
+@numba.njit(cache=True, error_model="numpy", inline="always")
+def _dot(x0, x1, x2, y):
+    """x0 y[0] + x1 y[1] + x2 y[2], summed in that order."""
+    return x0 * y[0] + x1 * y[1] + x2 * y[2]
+
+
+@numba.njit(cache=True, error_model="numpy", inline="always")
+def _transpose_times(r, x0, x1, x2):
+    """Rᵀ x for R given row-major as a 9-tuple r: component i is R[0, i] x0 + R[1, i] x1 + R[2, i] x2."""
+    return (r[0] * x0 + r[3] * x1 + r[6] * x2, r[1] * x0 + r[4] * x1 + r[7] * x2, r[2] * x0 + r[5] * x1 + r[8] * x2)
+
+
 @numba.njit(cache=True, error_model="numpy")
 def _update_kernel(rotation, position, covariance, diverged, process_noise, field_world, gradient_world, accel, mag,
                    mag_valid, accel_valid, up_world, sample_weights, gravity_weights, last_epm_position):
@@ -182,14 +197,16 @@ def _update_kernel(rotation, position, covariance, diverged, process_noise, fiel
     new_diverged = diverged.copy()
     information, prior, gradient = np.empty((6, 6)), np.empty((6, 6)), np.empty(6)
     L, M, C, X = np.empty((6, 6)), np.empty((6, 6)), np.empty((6, 6)), np.empty((6, 6))
-    R, GR, Gs, b = np.empty((3, 3)), np.empty((3, 3)), np.empty((3, 3)), np.empty(3)
+    R = np.empty((3, 3))
     H, residual = np.empty((4, 6)), np.empty(4)  # one sample's rows of H (or the gravity block's 3) and ỹ
+    WH = np.empty((4, 6))  # R⁻¹ H, scratch of _accumulate
     step, W, RJ = np.empty(6), np.empty((3, 3)), np.empty((3, 3))
     for p in range(n_poses):
         active = not diverged[p]
         for i in range(3):
             for j in range(3):
                 R[i, j] = rotation[p, i, j] if active else (1.0 if i == j else 0.0)
+        r = (R[0, 0], R[0, 1], R[0, 2], R[1, 0], R[1, 1], R[1, 2], R[2, 0], R[2, 1], R[2, 2])  # R, row-major
         information[:] = 0.0
         gradient[:] = 0.0
         total = 0.0
@@ -197,25 +214,22 @@ def _update_kernel(rotation, position, covariance, diverged, process_noise, fiel
             if not mag_valid[p, s]:
                 continue
             rows[p] += 4
-            f, G = field_world[p, s], gradient_world[p, s]
-            for i in range(3):  # b = Rᵀ f, GR = G R
-                b[i] = R[0, i] * f[0] + R[1, i] * f[1] + R[2, i] * f[2]
-                for j in range(3):
-                    GR[i, j] = G[i, 0] * R[0, j] + G[i, 1] * R[1, j] + G[i, 2] * R[2, j]
-            for i in range(3):  # Gs = Rᵀ G R, the gradient in the sensor frame
-                for j in range(3):
-                    Gs[i, j] = R[0, i] * GR[0, j] + R[1, i] * GR[1, j] + R[2, i] * GR[2, j]
+            b = _transpose_times(r, field_world[p, s, 0], field_world[p, s, 1], field_world[p, s, 2])  # Rᵀ f
             norm = math.sqrt(b[0] * b[0] + b[1] * b[1] + b[2] * b[2])
             m0, m1, m2 = mag[p, s, 0], mag[p, s, 1], mag[p, s, 2]
             H[0, 0] = H[0, 1] = H[0, 2] = 0.0  # |B|: ∂/∂ω = 0, ∂/∂v = b̂ᵀ Gs
-            for j in range(3):
-                H[0, 3 + j] = (b[0] * Gs[0, j] + b[1] * Gs[1, j] + b[2] * Gs[2, j]) / norm
-            residual[0] = math.sqrt(m0 * m0 + m1 * m1 + m2 * m2) - norm
             _hat_rows(H, b, 1)  # B: ∂/∂ω = [b]×, ∂/∂v = Gs
-            for i in range(3):
-                H[1 + i, 3], H[1 + i, 4], H[1 + i, 5] = Gs[i, 0], Gs[i, 1], Gs[i, 2]
-                residual[1 + i] = mag[p, s, i] - b[i]
-            total += _accumulate(information, gradient, H, residual, sample_weights, 4)
+            for j in range(3):  # column j of Gs = Rᵀ G R, the gradient in the sensor frame, from G R's
+                column = (r[j], r[3 + j], r[6 + j])
+                G_column = (_dot(gradient_world[p, s, 0, 0], gradient_world[p, s, 0, 1], gradient_world[p, s, 0, 2], column),
+                            _dot(gradient_world[p, s, 1, 0], gradient_world[p, s, 1, 1], gradient_world[p, s, 1, 2], column),
+                            _dot(gradient_world[p, s, 2, 0], gradient_world[p, s, 2, 1], gradient_world[p, s, 2, 2], column))
+                Gs = _transpose_times(r, G_column[0], G_column[1], G_column[2])
+                H[0, 3 + j] = _dot(b[0], b[1], b[2], Gs) / norm
+                H[1, 3 + j], H[2, 3 + j], H[3, 3 + j] = Gs
+            residual[0] = math.sqrt(m0 * m0 + m1 * m1 + m2 * m2) - norm
+            residual[1], residual[2], residual[3] = m0 - b[0], m1 - b[1], m2 - b[2]
+            total += _accumulate(information, gradient, H, residual, sample_weights, 4, WH)
         g0 = g1 = g2 = 0.0  # the gravity block: Σ of the valid accelerometer samples, normalized
         for s in range(n):
             if accel_valid[p, s]:
@@ -225,13 +239,12 @@ def _update_kernel(rotation, position, covariance, diverged, process_noise, fiel
         g_norm = math.sqrt(g0 * g0 + g1 * g1 + g2 * g2)
         if g_norm > 0.0:
             rows[p] += 3
-            for i in range(3):  # u = Rᵀ up
-                b[i] = R[0, i] * up_world[0] + R[1, i] * up_world[1] + R[2, i] * up_world[2]
-            _hat_rows(H, b, 0)  # G: ∂/∂ω = [u]×, ∂/∂v = 0
+            u = _transpose_times(r, up_world[0], up_world[1], up_world[2])  # Rᵀ up
+            _hat_rows(H, u, 0)  # G: ∂/∂ω = [u]×, ∂/∂v = 0
             for i in range(3):
                 H[i, 3] = H[i, 4] = H[i, 5] = 0.0
-            residual[0], residual[1], residual[2] = g0 / g_norm - b[0], g1 / g_norm - b[1], g2 / g_norm - b[2]
-            total += _accumulate(information, gradient, H, residual, gravity_weights, 3)
+            residual[0], residual[1], residual[2] = g0 / g_norm - u[0], g1 / g_norm - u[1], g2 / g_norm - u[2]
+            total += _accumulate(information, gradient, H, residual, gravity_weights, 3, WH)
         chi2[p] = total
         for i in range(6):
             for j in range(i, 6):
