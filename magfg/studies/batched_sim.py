@@ -6,7 +6,8 @@ the field gradient the sensor model does not need. It draws its noise in exactly
 order ``read_sensors`` would on the flattened (pose-major) batch, so the two agree
 reading for reading (tests/test_studies.py checks it). The field is the rig's truth model
 (``Rig.true_field_model``, the cylinder's field without its gradient); for the point dipole a
-component-wise kernel computes it faster.
+component-wise kernel computes it faster. A small numba kernel turns it into the sensor frame
+in one pass (the same products and sums as numpy's, so the same bits).
 
 A ``Scenario`` is everything a batched run needs: truth poses, the EPM path, the fixed
 rig errors and the seed of the sensor noise.
@@ -14,6 +15,7 @@ rig errors and the seed of the sensor noise.
 
 from dataclasses import dataclass
 
+import numba
 import numpy as np
 
 from factors.dipole import MU0_OVER_4PI
@@ -55,6 +57,23 @@ def _to_sensor(rotation, components):
             for i in range(3)]
 
 
+@numba.njit(cache=True)
+def _field_to_sensor(rotation, field):
+    """Rᵀ f (P, n, 3) T, sensor frame, of world fields f (P, n, 3) T; rotation (P, 1 or n, 3, 3) world
+    from sensor. The same to the bit as ``_to_sensor`` (R[0, i] f_x + R[1, i] f_y + R[2, i] f_z), in
+    one pass without temporaries."""
+    n_poses, n = field.shape[0], field.shape[1]
+    out = np.empty((n_poses, n, 3))
+    per_sample = rotation.shape[1] > 1
+    for p in range(n_poses):
+        for s in range(n):
+            t = s if per_sample else 0
+            f0, f1, f2 = field[p, s, 0], field[p, s, 1], field[p, s, 2]
+            for i in range(3):
+                out[p, s, i] = rotation[p, t, 0, i] * f0 + rotation[p, t, 1, i] * f1 + rotation[p, t, 2, i] * f2
+    return out
+
+
 def read_shared_path(rig, rotation, position, epm_position, epm_axis, epm_moment, errors, rng, rows=None):
     """Readings of P sensors over n shared EPM configurations, as ``read_sensors`` makes them.
 
@@ -77,13 +96,12 @@ def read_shared_path(rig, rotation, position, epm_position, epm_axis, epm_moment
     true_epm_axis = np.einsum("mij,nmj->nmi", errors.epm_axis_rotation, epm_axis)
     moment_vector = (np.asarray(epm_moment, dtype=float) * errors.moment_scale)[:, None] * true_epm_axis
     if rig.epm.field_model == "dipole":
-        field_world = _field_components(position, true_epm_position, moment_vector)
+        field_world = np.stack(_field_components(position, true_epm_position, moment_vector), axis=-1)
     else:
         sensor_position = position[:, None, :] if position.ndim == 2 else position
-        field = rig.true_field_model.field(sensor_position, true_epm_position, true_epm_axis,
-                                           np.asarray(epm_moment, dtype=float) * errors.moment_scale)
-        field_world = [field[..., i] for i in range(3)]
-    field_sensor = np.stack(_to_sensor(rotation, field_world), axis=-1)
+        field_world = rig.true_field_model.field(sensor_position, true_epm_position, true_epm_axis,
+                                                 np.asarray(epm_moment, dtype=float) * errors.moment_scale)
+    field_sensor = _field_to_sensor(rotation[:, None] if rotation.ndim == 3 else rotation, field_world)
     at_rest = [np.full((1, 1), f) for f in -rig.gravity_world]  # specific force at rest, m/s², world
     specific_force = np.stack(_to_sensor(rotation, at_rest), axis=-1)
     mag = field_sensor @ errors.hall_matrix.T + errors.hall_offset + rig.magnetometer.noise * mag_noise
