@@ -10,7 +10,8 @@ without the norm rows, for the dipole and the cylinder, and their ratio (target:
 (observer10k): the rig's cylinder model for 10,000 poses × n = 20 configurations × m = 2 EPMs
 (poses against shared EPM states), with the gradient (the EKF's call) and without it (the
 simulator's), in ns per (point, EPM) pair, and one ``BatchedEKF.update`` of 10,000 filters
-(target ≤ 100 ms); (6) the fixed-lag smoother's per-sample latency with the rig's (cylinder)
+(target ≤ 100 ms), on one thread (as in the study's workers) and on numba's threads (all
+cores, for a process alone on the machine); (6) the fixed-lag smoother's per-sample latency with the rig's (cylinder)
 field model (target: p99 ≤ 2 ms), from bench_estimators.
 Each timing figure is the best of several repeats, interleaved so that all variants see the
 same machine load. Run: python benchmarks/bench_cylinder.py [--latency-poses 3]
@@ -26,6 +27,7 @@ import time
 import timeit
 
 import gtsam
+import numba
 import numpy as np
 from scipy.spatial.transform import Rotation
 
@@ -112,9 +114,10 @@ def evaluation_rates(models, rig, rng):
 
 
 def batched_seconds(rig, poses, n):
-    """Best seconds of the study's batched calls: the rig's field model with and without the gradient
-    for ``poses`` static sensors × n configurations of 2 EPMs, and one update of ``poses`` filters
-    (from T0 = I, a fresh filter each time) on the block of readings those n configurations give."""
+    """Best seconds of the study's batched calls on one thread: the rig's field model with and without
+    the gradient for ``poses`` static sensors × n configurations of 2 EPMs, and one update of ``poses``
+    filters (from T0 = I, a fresh filter each time) on the block of readings those n configurations
+    give; and that update on all of numba's threads ("update, threads")."""
     scenario = make_scenario(rig, 2, n, 1, poses, seed=0)
     readings = scenario.block_readings(rig, 0, np.random.default_rng(scenario.noise_seed))
     model, points = rig.field_model, scenario.position[:, None, :]
@@ -127,9 +130,19 @@ def batched_seconds(rig, poses, n):
                    mag_valid=~readings["mag_saturated"], accel_valid=~readings["accel_saturated"])
         return time.perf_counter() - start
 
-    calls = {"field + gradient": lambda: timeit.timeit(lambda: model(points, *configurations), number=1),
-             "field": lambda: timeit.timeit(lambda: model.field(points, *configurations), number=1),
-             "update": update}
+    def one_thread(call):
+        def timed():
+            threads = numba.get_num_threads()
+            numba.set_num_threads(1)
+            try:
+                return call()
+            finally:
+                numba.set_num_threads(threads)
+        return timed
+
+    calls = {"field + gradient": one_thread(lambda: timeit.timeit(lambda: model(points, *configurations), number=1)),
+             "field": one_thread(lambda: timeit.timeit(lambda: model.field(points, *configurations), number=1)),
+             "update": one_thread(update), "update, threads": update}
     for call in calls.values():  # numba's first calls, compiling or loading its cache
         call()
     times = {name: [] for name in calls}
@@ -170,12 +183,14 @@ def main():
     poses, n = 10_000, 20
     seconds = batched_seconds(rig, poses, n)
     pairs = poses * n * 2
-    print(f"observer10k's batched calls, {poses} poses × n = {n} configurations × m = 2 EPMs (one core):")
+    print(f"observer10k's batched calls, {poses} poses × n = {n} configurations × m = 2 EPMs (one thread; "
+          f"load average {', '.join(f'{v:.1f}' for v in os.getloadavg())}):")
     print(f"  cylinder field + gradient: {seconds['field + gradient'] * 1e3:6.1f} ms "
           f"({seconds['field + gradient'] / pairs * 1e9:.0f} ns per pair)")
     print(f"  cylinder field alone:      {seconds['field'] * 1e3:6.1f} ms "
           f"({seconds['field'] / pairs * 1e9:.0f} ns per pair)")
-    print(f"  BatchedEKF.update, {poses} filters: {seconds['update'] * 1e3:6.1f} ms (target <= 100 ms)")
+    print(f"  BatchedEKF.update, {poses} filters: {seconds['update'] * 1e3:6.1f} ms (target <= 100 ms); "
+          f"on {numba.get_num_threads()} threads {seconds['update, threads'] * 1e3:6.1f} ms")
     measure_latency(rig, poses=args.latency_poses, seconds=60.0)
 
 

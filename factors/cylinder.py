@@ -31,8 +31,9 @@ Implementation: one numba kernel (compiled on first use, cached on disk) loops o
 step) and sums each point's field and gradient in scalars, not in scratch arrays; numpy
 only broadcasts the inputs before it (as views: EPM states shared by many points are not
 copied, and the kernel works out their constants once) and Python raises the errors after
-it. The kernels use numba's numpy error model (no zero-divisor checks): outside the
-magnet no divisor is zero.
+it. Calls of THREADED_PAIRS pairs or more split the points over numba's threads (the same
+numbers: each point is computed alone). The kernels use numba's numpy error model (no
+zero-divisor checks): outside the magnet no divisor is zero.
 """
 
 import math
@@ -50,6 +51,9 @@ CEL_TOLERANCE = 1e-8
 # Kernel status codes (the kernel cannot raise with a message; Python does, from these).
 _OK, _ZERO_AXIS, _NON_FINITE = 0, 1, 2
 _COPY_LIMIT = 10_000  # entries: inputs broadcast to at most this size are copied, larger ones viewed
+# Calls of at least this many (point, EPM) pairs (~15 ms) run on numba's threads (the same numbers;
+# numba.set_num_threads(1) keeps them on one, as the studies' workers do); smaller ones on the caller's.
+THREADED_PAIRS = 100_000
 
 
 class InsideMagnetError(SingularFieldError):
@@ -204,27 +208,14 @@ def _magnet_table(epm_axis, epm_moment, radius, length):
 
 
 @numba.njit(cache=True, error_model="numpy")
-def _field_kernel(position, epm_position, epm_axis, epm_moment, radius, length, with_gradient=True):
-    """Summed field and gradient of (point, EPM) pairs over a 2-D batch (A, B), skipping pairs inside a magnet.
-
-    position (A, B, 3) m; epm_position, epm_axis (A, B, m, 3); epm_moment, radius, length
-    (A, B, m); any strides, so broadcast inputs need no copies. Returns field (A, B, 3) T,
-    gradient (A, B, 3, 3) T/m (unless ``with_gradient``: (0, 0, 3, 3), not computed, and the
-    field the same to the bit), inside (A, B) bool (the point is inside or on at least one
-    magnet: its sums lack those magnets), the first inside pair as (count of inside pairs,
-    ρ, z, h in radii), and a status code (_OK, _ZERO_AXIS, _NON_FINITE).
-    """
-    n_a, n_b, m = epm_moment.shape
-    gradient_shape = (n_a, n_b, 3, 3) if with_gradient else (0, 0, 3, 3)
-    inside = np.zeros((n_a, n_b), dtype=np.bool_)
-    first_inside = np.zeros(4)
+def _field_points(first, last, position, epm_position, table, with_gradient, field, gradient, inside, first_inside):
+    """Points first … last − 1 (flat index over the batch (A, B)) of ``_field_kernel``, written into its
+    outputs (``table`` from ``_magnet_table``; ``first_inside`` as there, of these points); returns the
+    status (_OK or _NON_FINITE)."""
+    n_b, m = position.shape[1], epm_position.shape[2]
     status = _OK
-    table, axes_ok = _magnet_table(epm_axis, epm_moment, radius, length)
-    if not axes_ok:
-        return np.zeros((n_a, n_b, 3)), np.zeros(gradient_shape), inside, first_inside, _ZERO_AXIS
-    field, gradient = np.empty((n_a, n_b, 3)), np.empty(gradient_shape)  # every point's entries are set below
     a_step, b_step = int(table.shape[0] > 1), int(table.shape[1] > 1)  # 0: that axis of the table is shared
-    for i in range(n_a * n_b):
+    for i in range(first, last):
         a, b = divmod(i, n_b)
         f0 = f1 = f2 = 0.0  # the sums, in scalars: field, U (below) and the trace part
         u00 = u01 = u02 = u10 = u11 = u12 = u20 = u21 = u22 = trace_part = 0.0
@@ -280,7 +271,63 @@ def _field_kernel(position, epm_position, epm_axis, epm_moment, radius, length, 
         gradient[a, b, 0, 0], gradient[a, b, 0, 1], gradient[a, b, 0, 2] = u00 + u00 + trace_part, u01 + u10, u02 + u20
         gradient[a, b, 1, 0], gradient[a, b, 1, 1], gradient[a, b, 1, 2] = u10 + u01, u11 + u11 + trace_part, u12 + u21
         gradient[a, b, 2, 0], gradient[a, b, 2, 1], gradient[a, b, 2, 2] = u20 + u02, u21 + u12, u22 + u22 + trace_part
+    return status
+
+
+@numba.njit(cache=True, error_model="numpy")
+def _field_outputs(position, epm_axis, epm_moment, radius, length, with_gradient):
+    """The magnets' table and whether their axes are non-zero (``_magnet_table``), and the outputs of
+    ``_field_kernel``: field, gradient (zeros if an axis is zero, else to be filled), inside (all False)
+    and first_inside (zeros)."""
+    n_a, n_b = position.shape[0], position.shape[1]
+    gradient_shape = (n_a, n_b, 3, 3) if with_gradient else (0, 0, 3, 3)
+    table, axes_ok = _magnet_table(epm_axis, epm_moment, radius, length)
+    if axes_ok:  # every point's entries are set by _field_points
+        field, gradient = np.empty((n_a, n_b, 3)), np.empty(gradient_shape)
+    else:
+        field, gradient = np.zeros((n_a, n_b, 3)), np.zeros(gradient_shape)
+    return table, axes_ok, field, gradient, np.zeros((n_a, n_b), dtype=np.bool_), np.zeros(4)
+
+
+@numba.njit(cache=True, error_model="numpy")
+def _field_kernel(position, epm_position, epm_axis, epm_moment, radius, length, with_gradient=True):
+    """Summed field and gradient of (point, EPM) pairs over a 2-D batch (A, B), skipping pairs inside a magnet.
+
+    position (A, B, 3) m; epm_position, epm_axis (A, B, m, 3); epm_moment, radius, length
+    (A, B, m); any strides, so broadcast inputs need no copies. Returns field (A, B, 3) T,
+    gradient (A, B, 3, 3) T/m (unless ``with_gradient``: (0, 0, 3, 3), not computed, and the
+    field the same to the bit), inside (A, B) bool (the point is inside or on at least one
+    magnet: its sums lack those magnets), the first inside pair as (count of inside pairs,
+    ρ, z, h in radii), and a status code (_OK, _ZERO_AXIS, _NON_FINITE).
+    """
+    table, axes_ok, field, gradient, inside, first_inside = _field_outputs(position, epm_axis, epm_moment, radius,
+                                                                          length, with_gradient)
+    if not axes_ok:
+        return field, gradient, inside, first_inside, _ZERO_AXIS
+    status = _field_points(0, position.shape[0] * position.shape[1], position, epm_position, table, with_gradient,
+                           field, gradient, inside, first_inside)
     return field, gradient, inside, first_inside, status
+
+
+@numba.njit(cache=True, error_model="numpy", parallel=True)
+def _field_kernel_threads(position, epm_position, epm_axis, epm_moment, radius, length, with_gradient, slices):
+    """``_field_kernel`` on numba's threads, which take the points in ``slices`` contiguous slices: the
+    same numbers to the bit (each point is computed alone, by the same code), the same first inside pair."""
+    table, axes_ok, field, gradient, inside, first_inside = _field_outputs(position, epm_axis, epm_moment, radius,
+                                                                          length, with_gradient)
+    if not axes_ok:
+        return field, gradient, inside, first_inside, _ZERO_AXIS
+    n_points = position.shape[0] * position.shape[1]
+    slices = min(max(n_points, 1), slices)
+    statuses, slice_inside = np.empty(slices, dtype=np.int64), np.zeros((slices, 4))
+    for k in numba.prange(slices):
+        statuses[k] = _field_points(k * n_points // slices, (k + 1) * n_points // slices, position, epm_position,
+                                    table, with_gradient, field, gradient, inside, slice_inside[k])
+    for k in range(slices):  # the first slice with an inside pair has the first one
+        if slice_inside[k, 0] and not first_inside[0]:
+            first_inside[1:] = slice_inside[k, 1:]
+        first_inside[0] += slice_inside[k, 0]
+    return field, gradient, inside, first_inside, statuses.max()
 
 
 def _check_geometry(radius, length):
@@ -331,9 +378,14 @@ def _summed_field(position, epm_position, epm_axis, epm_moment, radius, length, 
     batch_position = view(position, batch + (3,))
     batch_epm_position, batch_axis = view(epm_position, shape + (3,)), view(epm_axis, shape + (3,))
     batch_moment = view(epm_moment, shape)
-    field, gradient, inside_point, first_inside, status = _field_kernel(
-        batch_position, batch_epm_position, batch_axis, batch_moment, view(radius, shape), view(length, shape),
-        with_gradient)
+    arguments = (batch_position, batch_epm_position, batch_axis, batch_moment, view(radius, shape), view(length, shape),
+                 with_gradient)
+    threads = numba.get_num_threads() if math.prod(shape) >= THREADED_PAIRS else 1
+    if threads > 1:
+        with numba.parallel_chunksize(1):  # slices handed out one at a time, to whichever thread is free
+            field, gradient, inside_point, first_inside, status = _field_kernel_threads(*arguments, 8 * threads)
+    else:
+        field, gradient, inside_point, first_inside, status = _field_kernel(*arguments)
     if status == _ZERO_AXIS:
         raise ValueError("an EPM magnetisation axis is the zero vector")
     if first_inside[0] and inside == "raise":

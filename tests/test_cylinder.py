@@ -5,6 +5,7 @@ Jacobians against finite differences, and the refusal of points inside or on a m
 import pickle
 
 import gtsam
+import numba
 import numpy as np
 import pytest
 import scipy.special as special
@@ -22,7 +23,8 @@ from factors import (
     summed_cylinder_field_world,
     summed_field_world,
 )
-from factors.cylinder import SURFACE_MARGIN, _cel, _cel_channels, _cel_pair
+from factors.cylinder import (SURFACE_MARGIN, THREADED_PAIRS, _cel, _cel_channels, _cel_pair, _field_kernel,
+                              _field_kernel_threads)
 from factors.gtsam_factors import field_factor, field_norm_factor, noise_model, stacked_block_factor
 from pose_derivatives import numerical_jacobian
 
@@ -457,3 +459,36 @@ def test_the_field_alone_is_the_full_calls_field_bit_for_bit(rng):
         np.testing.assert_array_equal(field, model(some, centres, axes, moments)[0])
     with pytest.raises(InsideMagnetError):
         CYLINDER.field(points, centres, axes, moments)
+
+
+@pytest.mark.parametrize("with_gradient", [True, False])
+def test_the_threaded_kernel_gives_the_serial_kernels_answer_bit_for_bit(rng, with_gradient):
+    """``_field_kernel_threads`` (calls of THREADED_PAIRS pairs or more) against ``_field_kernel``: every
+    output, with points inside magnets in several slices (the same first inside pair and count) and a
+    non-finite point; and a large call through ``CylinderField`` on one thread and on two."""
+    points = rng.uniform(-0.1, 0.1, size=(300, 4, 3))
+    centres = rng.uniform(0.2, 0.3, size=(300, 4, 2, 3)) * rng.choice([-1.0, 1.0], size=(300, 4, 2, 3))
+    axes = random_axes(rng, (300, 4, 2))
+    for p, k, j in ((17, 1, 0), (150, 3, 1), (151, 0, 1), (299, 2, 0)):
+        points[p, k] = centres[p, k, j] + 0.01 * random_axes(rng, ())
+    points[200, 2, 0] = np.nan
+    moments = np.broadcast_to([MOMENT, 0.5 * MOMENT], (300, 4, 2))
+    geometry = np.full((300, 4, 2), RADIUS), np.full((300, 4, 2), LENGTH)
+    serial = _field_kernel(points, centres, axes, moments, *geometry, with_gradient)
+    assert serial[3][0] == 4 and serial[4] == 2  # four inside pairs, a non-finite point
+    for slices in (1, 7, 64):
+        threaded = _field_kernel_threads(points, centres, axes, moments, *geometry, with_gradient, slices)
+        for ours, theirs in zip(threaded, serial):
+            np.testing.assert_array_equal(ours, theirs)
+    points = rng.uniform(-0.1, 0.1, size=(THREADED_PAIRS // 40 + 1, 1, 3))
+    centres = rng.uniform(0.2, 0.3, size=(20, 2, 3)) * rng.choice([-1.0, 1.0], size=(20, 2, 3))
+    axes = random_axes(rng, (20, 2))
+    model = CylinderField(RADIUS, LENGTH)
+    call = (lambda: model(points, centres, axes, [MOMENT, MOMENT])) if with_gradient else (
+        lambda: (model.field(points, centres, axes, [MOMENT, MOMENT]),))
+    threads = numba.get_num_threads()
+    numba.set_num_threads(1)
+    one = call()
+    numba.set_num_threads(threads)
+    for ours, theirs in zip(call(), one):
+        np.testing.assert_array_equal(ours, theirs)

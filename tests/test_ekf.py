@@ -1,11 +1,13 @@
 """The paper's EKF: converges from T0 = I on well-conditioned data, keeps P symmetric
 positive definite, and its information-form update equals the paper's gain form."""
 
+import numba
 import numpy as np
 import pytest
 
 from factors import field_in_sensor, field_norm, gravity_direction, se3_retract
 from factors.lie import so3_exp
+from magfg.estimators import ekf as ekf_module
 from magfg.estimators.ekf import BatchedEKF, PaperEKF, paper_covariances
 from magfg.core.evaluation import evaluate
 from magfg.sim.simulator import SimulationSpec, simulate
@@ -202,3 +204,28 @@ def test_batched_update_matches_the_per_pose_reference(rig, field_model):
         assert ekf.innovation_rows[1] == 4 * mag_valid[1].sum()  # no gravity rows without an accelerometer sample
         for state, old in zip((ekf.rotation, ekf.position, ekf.covariance), before):
             np.testing.assert_array_equal(state[5], old[5])
+
+
+def test_threaded_update_gives_the_single_threads_numbers_bit_for_bit(rig, monkeypatch):
+    """Batches of THREADED_POSES poses or more run on numba's threads: every output as on one thread,
+    with samples left out, a pose without a valid accelerometer sample and a frozen filter."""
+    monkeypatch.setattr(ekf_module, "THREADED_POSES", 1)
+    scenario = make_scenario(rig, 2, rig.block, 1, 40, seed=9)
+    readings = scenario.block_readings(rig, 0, np.random.default_rng(scenario.noise_seed))
+    mag_valid, accel_valid = np.random.default_rng(4).random((2, 40, rig.block)) > 0.2
+    accel_valid[3] = False
+    runs = []
+    for threads in (1, numba.get_num_threads()):
+        ekf = BatchedEKF(rig, 40, scenario.epm_moment)
+        ekf.diverged[5] = True
+        default = numba.get_num_threads()
+        numba.set_num_threads(threads)
+        try:
+            ekf.update(readings["accel"], readings["mag"], scenario.epm_position, scenario.epm_axis, mag_valid,
+                       accel_valid)
+        finally:
+            numba.set_num_threads(default)
+        runs.append(ekf)
+    for name in ("rotation", "position", "covariance", "innovation_chi2", "innovation_rows", "block_information",
+                 "diverged"):
+        np.testing.assert_array_equal(getattr(runs[1], name), getattr(runs[0], name), err_msg=name)

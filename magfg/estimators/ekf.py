@@ -10,8 +10,9 @@ work instead of a (4n + 3)-square solve. Covariances are the paper's Table I, fr
 
 ``BatchedEKF`` runs many independent filters at once (one per simulated pose): numpy calls
 the rig's field model for every pose and sample, then one numba kernel (compiled on first
-use, cached on disk) does the rest pose by pose; ``PaperEKF`` is the online,
-one-sample-at-a-time filter built on it with a batch of one.
+use, cached on disk) does the rest pose by pose, in scalars where it can, on numba's threads
+for batches of THREADED_POSES or more (the same numbers: each pose is computed alone);
+``PaperEKF`` is the online, one-sample-at-a-time filter built on it with a batch of one.
 """
 
 import math
@@ -33,6 +34,10 @@ MIN_EPM_DISTANCE = 0.01  # m: an estimate this close to an EPM centre has diverg
 # factor graph's 1000 at 3.9 µT) the block is not explained within R. The same R makes the
 # information's σ about 30 × pessimistic, so the σ limit is the paper's 5 mm tolerance itself.
 EKF_GATE = QualityGate(max_reduced_chi2=2.0, max_position_sigma=5e-3)
+# Batches of at least this many poses run on numba's threads (``_update_kernel_threads``, the same numbers;
+# numba.set_num_threads(1) keeps them on one, as the studies' workers do); smaller ones, such as a study
+# chunk's or the online filter's, on the calling thread.
+THREADED_POSES = 2_000
 _SMALL_ANGLE = 1e-8  # rad; below this the retraction's coefficients use their Taylor series (as factors.lie)
 
 
@@ -174,34 +179,18 @@ def _transpose_times(r, x0, x1, x2):
 
 
 @numba.njit(cache=True, error_model="numpy")
-def _update_kernel(rotation, position, covariance, diverged, process_noise, field_world, gradient_world, accel, mag,
-                   mag_valid, accel_valid, up_world, sample_weights, gravity_weights, last_epm_position):
-    """The update of ``BatchedEKF.update`` after the field model, pose by pose.
-
-    rotation (P, 3, 3), position (P, 3) m, covariance (P, 6, 6); diverged (P,) bool: frozen
-    poses are evaluated at R = I (their field was taken at a stand-in position) and keep
-    their state. field_world (P, n, 3) T and gradient_world (P, n, 3, 3) T/m at the
-    estimate; accel (P, n, 3) m/s², mag (P, n, 3) T, sensor frame; valid masks (P, n);
-    up_world (3,); weights R⁻¹ of [|B|, B_x, B_y, B_z] (4,) and of [G_x, G_y, G_z] (3,);
-    last_epm_position (1 or P, m, 3) m, the EPM centres at the block's last sample.
-    Returns the new rotation, position and covariance, the innovation χ² ỹᵀR⁻¹ỹ and its
-    row count (P,), the block's own information HᵀR⁻¹H (P, 6, 6), and ``diverged`` with the
-    poses added whose new position is non-finite, beyond DIVERGENCE_RADIUS of the centre or
-    within MIN_EPM_DISTANCE of an EPM (NaN fails every comparison, and a non-finite rotation
-    always comes with a non-finite position: p' = p + R J_l v involves every entry of R and ξ).
-    """
-    n_poses, n = mag.shape[0], mag.shape[1]
-    new_rotation, new_position = np.empty_like(rotation), np.empty_like(position)
-    new_covariance, block_information = np.empty_like(covariance), np.empty_like(covariance)
-    chi2, rows = np.empty(n_poses), np.zeros(n_poses, dtype=np.int64)
-    new_diverged = diverged.copy()
+def _update_poses(first, last, rotation, position, covariance, diverged, process_noise, field_world, gradient_world,
+                  accel, mag, mag_valid, accel_valid, up_world, sample_weights, gravity_weights, last_epm_position,
+                  new_rotation, new_position, new_covariance, chi2, rows, block_information, new_diverged):
+    """Poses first … last − 1 of ``_update_kernel``, written into its outputs (made by ``_outputs``)."""
+    n = mag.shape[1]
     information, prior, gradient = np.empty((6, 6)), np.empty((6, 6)), np.empty(6)
     L, M, C, X = np.empty((6, 6)), np.empty((6, 6)), np.empty((6, 6)), np.empty((6, 6))
     R = np.empty((3, 3))
     H, residual = np.empty((4, 6)), np.empty(4)  # one sample's rows of H (or the gravity block's 3) and ỹ
     WH = np.empty((4, 6))  # R⁻¹ H, scratch of _accumulate
     step, W, RJ = np.empty(6), np.empty((3, 3)), np.empty((3, 3))
-    for p in range(n_poses):
+    for p in range(first, last):
         active = not diverged[p]
         for i in range(3):
             for j in range(3):
@@ -270,6 +259,56 @@ def _update_kernel(rotation, position, covariance, diverged, process_noise, fiel
             closest = min(closest, d0 * d0 + d1 * d1 + d2 * d2)
         if not (closest >= MIN_EPM_DISTANCE**2 and x[0] * x[0] + x[1] * x[1] + x[2] * x[2] <= DIVERGENCE_RADIUS**2):
             new_diverged[p] = True
+
+
+@numba.njit(cache=True)
+def _outputs(rotation, position, covariance, diverged):
+    """The update's output arrays for P poses (see ``_update_kernel``); ``rows`` zeroed, ``diverged`` copied."""
+    n_poses = rotation.shape[0]
+    return (np.empty_like(rotation), np.empty_like(position), np.empty_like(covariance), np.empty(n_poses),
+            np.zeros(n_poses, dtype=np.int64), np.empty_like(covariance), diverged.copy())
+
+
+@numba.njit(cache=True, error_model="numpy")
+def _update_kernel(rotation, position, covariance, diverged, process_noise, field_world, gradient_world, accel, mag,
+                   mag_valid, accel_valid, up_world, sample_weights, gravity_weights, last_epm_position):
+    """The update of ``BatchedEKF.update`` after the field model, pose by pose.
+
+    rotation (P, 3, 3), position (P, 3) m, covariance (P, 6, 6); diverged (P,) bool: frozen
+    poses are evaluated at R = I (their field was taken at a stand-in position) and keep
+    their state. field_world (P, n, 3) T and gradient_world (P, n, 3, 3) T/m at the
+    estimate; accel (P, n, 3) m/s², mag (P, n, 3) T, sensor frame; valid masks (P, n);
+    up_world (3,); weights R⁻¹ of [|B|, B_x, B_y, B_z] (4,) and of [G_x, G_y, G_z] (3,);
+    last_epm_position (1 or P, m, 3) m, the EPM centres at the block's last sample.
+    Returns the new rotation, position and covariance, the innovation χ² ỹᵀR⁻¹ỹ and its
+    row count (P,), the block's own information HᵀR⁻¹H (P, 6, 6), and ``diverged`` with the
+    poses added whose new position is non-finite, beyond DIVERGENCE_RADIUS of the centre or
+    within MIN_EPM_DISTANCE of an EPM (NaN fails every comparison, and a non-finite rotation
+    always comes with a non-finite position: p' = p + R J_l v involves every entry of R and ξ).
+    """
+    new_rotation, new_position, new_covariance, chi2, rows, block_information, new_diverged = _outputs(
+        rotation, position, covariance, diverged)
+    _update_poses(0, rotation.shape[0], rotation, position, covariance, diverged, process_noise, field_world,
+                  gradient_world, accel, mag, mag_valid, accel_valid, up_world, sample_weights, gravity_weights,
+                  last_epm_position, new_rotation, new_position, new_covariance, chi2, rows, block_information, new_diverged)
+    return new_rotation, new_position, new_covariance, chi2, rows, block_information, new_diverged
+
+
+@numba.njit(cache=True, error_model="numpy", parallel=True)
+def _update_kernel_threads(rotation, position, covariance, diverged, process_noise, field_world, gradient_world, accel,
+                           mag, mag_valid, accel_valid, up_world, sample_weights, gravity_weights, last_epm_position,
+                           slices):
+    """``_update_kernel`` on numba's threads, which take the poses in ``slices`` contiguous slices: the
+    same numbers to the bit (every pose is computed alone, by the same code)."""
+    new_rotation, new_position, new_covariance, chi2, rows, block_information, new_diverged = _outputs(
+        rotation, position, covariance, diverged)
+    n_poses = rotation.shape[0]
+    slices = min(n_poses, slices)
+    for k in numba.prange(slices):
+        _update_poses(k * n_poses // slices, (k + 1) * n_poses // slices, rotation, position, covariance, diverged,
+                      process_noise, field_world, gradient_world, accel, mag, mag_valid, accel_valid, up_world,
+                      sample_weights, gravity_weights, last_epm_position, new_rotation, new_position, new_covariance,
+                      chi2, rows, block_information, new_diverged)
     return new_rotation, new_position, new_covariance, chi2, rows, block_information, new_diverged
 
 
@@ -324,11 +363,17 @@ class BatchedEKF:
         epm_position = np.asarray(epm_position, dtype=float)
         last_epm_position = epm_position[..., -1, :, :].reshape(-1, *epm_position.shape[-2:])  # (1 or P, m, 3)
         c = np.ascontiguousarray
+        arguments = (c(self.rotation), c(self.position), c(self.covariance), c(diverged, dtype=bool), self.process_noise,
+                     c(field_world), c(gradient_world), c(accel, dtype=float), c(mag, dtype=float), c(mag_valid),
+                     c(accel_valid), self.up_world, self._sample_weights, self._gravity_weights, c(last_epm_position))
+        threads = numba.get_num_threads() if n_poses >= THREADED_POSES else 1
+        if threads > 1:
+            with numba.parallel_chunksize(1):  # slices handed out one at a time, to whichever thread is free
+                outputs = _update_kernel_threads(*arguments, 8 * threads)
+        else:
+            outputs = _update_kernel(*arguments)
         (self.rotation, self.position, self.covariance, self.innovation_chi2, self.innovation_rows,
-         self.block_information, self.diverged) = _update_kernel(
-            c(self.rotation), c(self.position), c(self.covariance), c(diverged, dtype=bool), self.process_noise,
-            c(field_world), c(gradient_world), c(accel, dtype=float), c(mag, dtype=float), c(mag_valid), c(accel_valid),
-            self.up_world, self._sample_weights, self._gravity_weights, c(last_epm_position))
+         self.block_information, self.diverged) = outputs
 
 
 def _compile_kernel(rig, epm_moment):

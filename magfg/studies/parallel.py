@@ -14,6 +14,8 @@ shared output folder cannot run code. What a chunk may return is listed in ``enc
 Every chunk draws its random numbers from seeds in its own task (the studies pass
 ``seed=[seed, chunk index]`` or the cell's key), never from the worker's state, so the
 results do not depend on the backend, the number of workers, or which worker ran a chunk.
+A chunk runs numba's kernels on its own thread only (``numba.set_num_threads(1)``): the
+workers already fill the cores.
 
 Backends: joblib's ``loky`` (local processes, the default), ``threading`` and
 ``sequential``; ``dask`` (``pip install "magfg[cluster]"``), the supported cluster engine:
@@ -31,6 +33,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import joblib
+import numba
 import numpy as np
 from joblib import Parallel, delayed, parallel_config
 from tqdm.auto import tqdm
@@ -168,8 +171,14 @@ def _store(path, arrays):
 
 
 def _call(function, task):
-    """Run one chunk and encode its result (in the worker)."""
-    return encode(function(**task))
+    """Run one chunk and encode its result (in the worker), numba's kernels on this one thread: the
+    workers already fill the cores (the kernels' threaded paths give the same numbers either way)."""
+    threads = numba.get_num_threads()
+    numba.set_num_threads(1)  # for this thread only
+    try:
+        return encode(function(**task))
+    finally:
+        numba.set_num_threads(threads)
 
 
 def _dask():
