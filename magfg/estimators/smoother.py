@@ -80,6 +80,7 @@ from magfg.core.sample import SampleAccount
 
 
 _EMPTY_IMU_WINDOW = (np.empty((0, 3)), np.empty((0, 3)))  # accel m/s², gyro rad/s (NaN: no reading), sensor frame
+WARM_UP_BATCH = 2000  # field points of _compile_kernels' batched call (EPM states broadcast to 2000 × m × 3)
 BIAS_SETTLE = 2.0  # s of IMU chain after which the gyro bias counts as estimated (rest detector)
 START_PRIOR_SCALE = 10.0  # × the σ of a moving fix, as the first key's prior
 
@@ -522,13 +523,19 @@ class FixedLagLocalizer:
 
 
 def _compile_kernels(rig, epm_moment):
-    """Run the numba kernels of a block update once on a dummy configuration, so that their compilation
-    (seconds, on the first run after an install; cached on disk after it) happens here and not in the
-    first block of a live session."""
+    """Run the numba kernels of a block update and of the search once on a dummy configuration, for the
+    argument types they get there, so that their compilation (seconds, on the first run after an
+    install; cached on disk after it) happens here and not in the first block of a live session."""
     far, axis = warm_up_configuration(len(epm_moment))
     rig_error_information(np.eye(3), np.zeros(3), far, axis, epm_moment, np.ones((1, 3)))
-    rig_error_rows(np.eye(3), np.zeros(3), far, axis, epm_moment)
-    rig.field_model(np.zeros((1, 3)), far, axis, epm_moment)
+    read_only = np.zeros(3)
+    read_only.flags.writeable = False  # as GTSAM's translations arrive
+    for position in (np.zeros(3), read_only):
+        rig_error_rows(np.eye(3), position, far, axis, epm_moment)
+    # one point, and the initializer's batches: EPM states broadcast over more than the cylinder's
+    # copy limit (factors.cylinder: 10,000 entries) go to its kernel as read-only views
+    for points in (1, WARM_UP_BATCH):
+        rig.field_model(np.zeros((points, 3)), far, axis, epm_moment)
     compile_kernels(rig.field_model, far[0], axis[0], epm_moment, rig.gravity_world)
 
 
