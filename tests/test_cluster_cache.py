@@ -5,13 +5,14 @@ import dataclasses
 import json
 import os
 import signal
+import struct
 import subprocess
 import sys
 import time
 
 import numpy as np
 import pytest
-from hypothesis import given, settings
+from hypothesis import example, given, settings
 from hypothesis import strategies as st
 from hypothesis.extra import numpy as hnp
 
@@ -61,6 +62,7 @@ RESULTS = st.recursive(LEAVES, lambda inner: st.lists(inner, max_size=3) | st.li
 
 @settings(max_examples=60, deadline=None)
 @given(RESULTS)
+@example(struct.unpack("d", struct.pack("Q", 0x7FF8000000000001))[0])  # a NaN with a payload (found by hypothesis)
 def test_any_plain_result_round_trips_exactly(tmp_path_factory, value):
     assert same(round_trip(value, tmp_path_factory.mktemp("codec")), value)
 

@@ -77,7 +77,8 @@ def encode(result):
     A result may be built from: ndarrays (any dtype but object; exact ``np.ndarray`` only,
     no subclass), NumPy scalars, None, bool, int, float, str, bytes, lists, tuples, dicts
     with str keys, and the dataclasses in ``DATACLASSES``. The structure goes into the
-    entry ``layout`` as JSON; arrays keep their dtype, shape and bytes.
+    entry ``layout`` as JSON; arrays keep their dtype, shape and bytes, and so do floats (stored
+    as float64 scalars: JSON would turn every NaN into the one canonical NaN).
     """
     arrays = {}
 
@@ -90,8 +91,10 @@ def encode(result):
         return {tag: name}
 
     def layout(value):
-        if value is None or type(value) in (bool, int, float, str):
+        if value is None or type(value) in (bool, int, str):
             return {"value": value}
+        if type(value) is float:  # as a float64, not in the JSON: a NaN keeps its payload bits
+            return store(np.float64(value), "float")
         if type(value) is np.ndarray:
             return store(value, "array")
         if isinstance(value, np.generic):
@@ -136,6 +139,8 @@ def _rebuild(node, arrays):
         return arrays[content]
     if tag == "scalar":
         return arrays[content][()]
+    if tag == "float":
+        return float(arrays[content][()])
     if tag == "bytes":
         return arrays[content].tobytes()
     if tag == "list":
