@@ -28,7 +28,7 @@ def recording():
     gyro = np.random.default_rng(0).normal(scale=0.01, size=(rec.n_samples, 3))
     flags = np.zeros(rec.n_samples, dtype=bool)
     flags[5:8] = True
-    return replace(rec, gyro=gyro, mag_saturated=flags)
+    return replace(rec, gyro=gyro, mag_saturated=flags, gyro_saturated=np.isin(np.arange(rec.n_samples), [9, 40]))
 
 
 @pytest.fixture(scope="module")
@@ -53,7 +53,7 @@ def assert_same_samples(back, rec):
 def test_export_then_import_gives_back_the_same_samples(recording, recording_path, tmp_path, capsys, fmt, name):
     bag, back = tmp_path / name, tmp_path / "back.h5"
     assert main(["export", str(recording_path), "--bag", str(bag), "--format", fmt]) == 0
-    assert "3 saturation flag(s) not written" in capsys.readouterr().out
+    assert "5 saturation flag(s) not written" in capsys.readouterr().out  # 3 magnetometer, 2 gyroscope
     moments = [str(m) for m in recording.epm_moment]
     assert main(["import", str(bag), "--out", str(back), *TOPIC_FLAGS, "--truth-topic", "/tracker/pose",
                  "--moment", moments[0], "--moment", moments[1]]) == 0

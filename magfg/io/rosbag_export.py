@@ -150,5 +150,5 @@ def write_bag(path, recording, fmt=None):
                                                    truth_q[i])))
             for conn, message in messages:
                 writer.write(conn, stamp, serialize(message, conn.msgtype))
-    flags = [recording.mag_saturated, recording.accel_saturated]
+    flags = [recording.mag_saturated, recording.accel_saturated, recording.gyro_saturated]
     return int(sum(np.count_nonzero(f) for f in flags if f is not None))
