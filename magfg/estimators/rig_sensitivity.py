@@ -91,15 +91,17 @@ def rig_error_information(rotation, position, epm_position, epm_axis, epm_moment
     """(Jᵀ W J (6, 6), Jᵀ W J_θ (6, 6m + 9)) of k configurations at one pose, with J the pose Jacobian
     and J_θ the rig-error derivatives of ``rig_error_rows`` and W = diag(weight²), weight (k, 3)
     per row (1/σ, 1/T)."""
-    # fresh, writeable C-order copies: numba compiles a kernel anew for read-only or Fortran-order
-    # arrays (as GTSAM returns)
-    return _weighted_terms(*(np.array(a, dtype=float, order="C") for a in (rotation, position, epm_position, epm_axis)),
-                           MU0_OVER_4PI * np.array(epm_moment, dtype=float), np.array(weight, dtype=float, order="C"))
+    return _weighted_terms(*_fresh(rotation, position, epm_position, epm_axis),
+                           MU0_OVER_4PI * np.array(epm_moment, dtype=float), *_fresh(weight))
 
 
 def rig_error_rows(rotation, position, epm_position, epm_axis, epm_moment):
     """(pose Jacobian (k, 3, 6), rig-error derivatives (k, 3, 6m + 9)) of k configurations
     (epm_position, epm_axis (k, m, 3) world) at one pose; see the module docstring."""
-    return _rows(np.ascontiguousarray(rotation, dtype=float), np.ascontiguousarray(position, dtype=float),
-                 np.ascontiguousarray(epm_position, dtype=float), np.ascontiguousarray(epm_axis, dtype=float),
-                 MU0_OVER_4PI * np.asarray(epm_moment, dtype=float))
+    return _rows(*_fresh(rotation, position, epm_position, epm_axis), MU0_OVER_4PI * np.asarray(epm_moment, dtype=float))
+
+
+def _fresh(*arrays):
+    """Fresh, writeable C-order float copies: numba compiles a kernel anew for read-only or
+    Fortran-order arrays (as GTSAM returns), which would land in a session's first blocks."""
+    return tuple(np.array(a, dtype=float, order="C") for a in arrays)

@@ -528,10 +528,7 @@ def _compile_kernels(rig, epm_moment):
     install; cached on disk after it) happens here and not in the first block of a live session."""
     far, axis = warm_up_configuration(len(epm_moment))
     rig_error_information(np.eye(3), np.zeros(3), far, axis, epm_moment, np.ones((1, 3)))
-    read_only = np.zeros(3)
-    read_only.flags.writeable = False  # as GTSAM's translations arrive
-    for position in (np.zeros(3), read_only):
-        rig_error_rows(np.eye(3), position, far, axis, epm_moment)
+    rig_error_rows(np.eye(3), np.zeros(3), far, axis, epm_moment)
     # one point, and the initializer's batches: EPM states broadcast over more than the cylinder's
     # copy limit (factors.cylinder: 10,000 entries) go to its kernel as read-only views
     for points in (1, WARM_UP_BATCH):
