@@ -302,7 +302,7 @@ class Search:
             self.gyro_bias = gyro_bias_sensitivity(window, bias) if with_gyro else None
             D = self.offsets[1]
             up = window.up_sensor
-            if window.imu_ok and window.gyro is not None and len(D):
+            if with_gyro and len(D):
                 up = unit_direction(np.einsum("kij,kj->i", D, window.accel[window.field_index]))
             self.view = replace(window, mag=np.einsum("kij,kj->ki", D, window.mag), up_sensor=up)
         self.units = 0.0
