@@ -6,8 +6,8 @@ the field gradient the sensor model does not need. It draws its noise in exactly
 order ``read_sensors`` would on the flattened (pose-major) batch, so the two agree
 reading for reading (tests/test_studies.py checks it). The field is the rig's truth model
 (``Rig.true_field_model``, the cylinder's field without its gradient); for the point dipole a
-component-wise kernel computes it faster. A small numba kernel turns it into the sensor frame
-in one pass (the same products and sums as numpy's, so the same bits).
+component-wise kernel computes it faster. A small numba kernel turns it (and gravity) into the
+sensor frame in one pass (the same products and sums as numpy's, so the same bits).
 
 A ``Scenario`` is everything a batched run needs: truth poses, the EPM path, the fixed
 rig errors and the seed of the sensor noise.
@@ -50,27 +50,20 @@ def shared_path_field(position, epm_position, moment_vector):
     return np.stack(_field_components(position, epm_position, moment_vector), axis=-1)
 
 
-def _to_sensor(rotation, components):
-    """Rᵀ v as arrays (P, n) for world components 3 × (P, n); rotation (P, 3, 3) or (P, n, 3, 3)."""
-    R = rotation[:, None] if rotation.ndim == 3 else rotation
-    return [R[..., 0, i] * components[0] + R[..., 1, i] * components[1] + R[..., 2, i] * components[2]
-            for i in range(3)]
-
-
 @numba.njit(cache=True)
-def _field_to_sensor(rotation, field):
-    """Rᵀ f (P, n, 3) T, sensor frame, of world fields f (P, n, 3) T; rotation (P, 1 or n, 3, 3) world
-    from sensor. The same to the bit as ``_to_sensor`` (R[0, i] f_x + R[1, i] f_y + R[2, i] f_z), in
-    one pass without temporaries."""
-    n_poses, n = field.shape[0], field.shape[1]
+def _to_sensor(rotation, vector):
+    """Rᵀ v (P, n, 3), sensor frame, of world vectors v (P, n, 3); rotation (P, 1 or n, 3, 3) world
+    from sensor. In one pass without temporaries, each component R[0, i] v_x + R[1, i] v_y +
+    R[2, i] v_z in that order (numpy's products and sums, so the same bits)."""
+    n_poses, n = vector.shape[0], vector.shape[1]
     out = np.empty((n_poses, n, 3))
     per_sample = rotation.shape[1] > 1
     for p in range(n_poses):
         for s in range(n):
             t = s if per_sample else 0
-            f0, f1, f2 = field[p, s, 0], field[p, s, 1], field[p, s, 2]
+            v0, v1, v2 = vector[p, s, 0], vector[p, s, 1], vector[p, s, 2]
             for i in range(3):
-                out[p, s, i] = rotation[p, t, 0, i] * f0 + rotation[p, t, 1, i] * f1 + rotation[p, t, 2, i] * f2
+                out[p, s, i] = rotation[p, t, 0, i] * v0 + rotation[p, t, 1, i] * v1 + rotation[p, t, 2, i] * v2
     return out
 
 
@@ -101,9 +94,10 @@ def read_shared_path(rig, rotation, position, epm_position, epm_axis, epm_moment
         sensor_position = position[:, None, :] if position.ndim == 2 else position
         field_world = rig.true_field_model.field(sensor_position, true_epm_position, true_epm_axis,
                                                  np.asarray(epm_moment, dtype=float) * errors.moment_scale)
-    field_sensor = _field_to_sensor(rotation[:, None] if rotation.ndim == 3 else rotation, field_world)
-    at_rest = [np.full((1, 1), f) for f in -rig.gravity_world]  # specific force at rest, m/s², world
-    specific_force = np.stack(_to_sensor(rotation, at_rest), axis=-1)
+    per_sample_rotation = rotation[:, None] if rotation.ndim == 3 else rotation
+    field_sensor = _to_sensor(per_sample_rotation, field_world)
+    at_rest = np.tile(-np.asarray(rig.gravity_world, dtype=float), per_sample_rotation.shape[:2] + (1,))  # m/s², world
+    specific_force = _to_sensor(per_sample_rotation, at_rest)
     mag = field_sensor @ errors.hall_matrix.T + errors.hall_offset + rig.magnetometer.noise * mag_noise
     accel = specific_force + errors.accel_bias + rig.imu.accel_noise * accel_noise
     mag, mag_saturated = quantize_and_saturate(mag, rig.magnetometer.lsb, rig.magnetometer.range)
