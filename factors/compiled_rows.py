@@ -13,6 +13,8 @@ dipole field of all EPMs. ``kernel_spec(field_model)`` maps a field model to (ki
 length), or None for one this kernel does not compute (then callers keep the numpy path).
 """
 
+import math
+
 import numba
 import numpy as np
 
@@ -59,6 +61,31 @@ def mat3_vec(a, v):
     for i in range(3):
         out[i] = a[i, 0] * v[0] + a[i, 1] * v[1] + a[i, 2] * v[2]
     return out
+
+
+@numba.njit(cache=True)
+def so3_exp_into(phi, out):
+    """out (3, 3) = Exp(φ) of a rotation vector (rad): Rodrigues, with ``factors.lie.so3_exp``'s series
+    below 1e-8 rad; no allocation (kernels run it at every IMU sample)."""
+    theta = math.sqrt(phi[0] * phi[0] + phi[1] * phi[1] + phi[2] * phi[2])
+    if theta < 1e-8:
+        a, b = 1.0 - theta * theta / 6.0, 0.5 - theta * theta / 24.0
+    else:
+        a, b = math.sin(theta) / theta, (1.0 - math.cos(theta)) / (theta * theta)
+    x, y, z = phi[0], phi[1], phi[2]
+    W = ((0.0, -z, y), (z, 0.0, -x), (-y, x, 0.0))
+    for i in range(3):
+        for j in range(3):
+            WW = W[i][0] * W[0][j] + W[i][1] * W[1][j] + W[i][2] * W[2][j]
+            out[i, j] = (1.0 if i == j else 0.0) + a * W[i][j] + b * WW
+
+
+@numba.njit(cache=True)
+def mat3_into(a, b, out):
+    """out = a b of 3 × 3 matrices (out must not alias a or b)."""
+    for i in range(3):
+        for j in range(3):
+            out[i, j] = a[i, 0] * b[0, j] + a[i, 1] * b[1, j] + a[i, 2] * b[2, j]
 
 
 @numba.njit(cache=True)

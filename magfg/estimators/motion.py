@@ -28,14 +28,13 @@ freedom). Both thresholds are the 99.9 % quantiles, so a sensor at rest is calle
 acceleration far beyond the accelerometer's.
 """
 
-import math
-
 import gtsam
 import numba
 import numpy as np
 from scipy.stats import chi2
 
-from factors.compiled_rows import kernel_spec, mat3, mat3_vec, raise_for_status, summed_field_gradient
+from factors.compiled_rows import (kernel_spec, mat3, mat3_into, mat3_vec, raise_for_status, so3_exp_into,
+                                   summed_field_gradient)
 from factors.gtsam_factors import LastLinearization, _fill_jacobian, pose_point
 from factors.lie import hat
 from factors.models import field_in_sensor
@@ -71,50 +70,75 @@ def in_block_offsets(block, gravity_world, bias=None, with_imu=True):
     if not with_imu or block.gyro is None or block.t_samples is None:
         return tau, np.broadcast_to(np.eye(3), (k, 3, 3)), np.zeros((k, 3)), np.zeros((k, 3))
     bias = bias or gtsam.imuBias.ConstantBias()
-    D, c = _imu_offsets(np.asarray(block.t_samples, dtype=float), np.asarray(block.gyro - bias.gyroscope(), dtype=float),
-                        np.asarray(block.accel - bias.accelerometer(), dtype=float),
+    D, c = _imu_offsets(np.asarray(block.t_samples, dtype=float), np.asarray(block.gyro, dtype=float),
+                        np.asarray(bias.gyroscope(), dtype=float), np.asarray(block.accel - bias.accelerometer(), dtype=float),
                         np.asarray(block.field_index, dtype=np.int64), np.asarray(tau, dtype=float))
     w = 0.5 * np.asarray(gravity_world, dtype=float) * (tau ** 2)[:, None]
     return tau, D, c, w
 
 
 @numba.njit(cache=True)
-def _so3_exp(phi):
-    """Exp(φ) (3, 3) of a rotation vector (rad): Rodrigues, with ``factors.lie.so3_exp``'s series below 1e-8 rad."""
-    theta = math.sqrt(phi[0] * phi[0] + phi[1] * phi[1] + phi[2] * phi[2])
-    if theta < 1e-8:
-        a, b = 1.0 - theta * theta / 6.0, 0.5 - theta * theta / 24.0
-    else:
-        a, b = math.sin(theta) / theta, (1.0 - math.cos(theta)) / (theta * theta)
-    W = _hat(phi)
-    return np.eye(3) + a * W + b * mat3(W, W)
+def _integrate_block(t, gyro, gyro_bias, accel, dR, dv, dp, step):
+    """ΔR (n, 3, 3), Δv, Δp (n, 3) of the readings gyro (n, 3) rad/s minus ``gyro_bias`` (3,) and the
+    bias-corrected accel (n, 3) m/s² at times t (n,) s, integrated forward from the block's first
+    sample (midpoint rotation, trapezoid specific force, as magfg.estimators.imu), into the given
+    arrays (``step`` (3, 3) scratch)."""
+    n = t.shape[0]
+    phi, later, a = np.empty(3), np.empty(3), np.empty(3)
+    for i in range(3):
+        for j in range(3):
+            dR[0, i, j] = 1.0 if i == j else 0.0
+        dv[0, i] = 0.0
+        dp[0, i] = 0.0
+    for j in range(n - 1):
+        dt = t[j + 1] - t[j]
+        for x in range(3):
+            phi[x] = 0.5 * ((gyro[j, x] - gyro_bias[x]) + (gyro[j + 1, x] - gyro_bias[x])) * dt
+        so3_exp_into(phi, step)
+        mat3_into(dR[j], step, dR[j + 1])
+        for x in range(3):
+            later[x] = step[x, 0] * accel[j + 1, 0] + step[x, 1] * accel[j + 1, 1] + step[x, 2] * accel[j + 1, 2]
+        for x in range(3):
+            later[x] = 0.5 * (accel[j, x] + later[x])
+        for x in range(3):
+            a[x] = dR[j, x, 0] * later[0] + dR[j, x, 1] * later[1] + dR[j, x, 2] * later[2]
+        for x in range(3):
+            dp[j + 1, x] = dp[j, x] + dv[j, x] * dt + 0.5 * a[x] * dt * dt
+            dv[j + 1, x] = dv[j, x] + a[x] * dt
 
 
 @numba.njit(cache=True)
-def _imu_offsets(t, gyro, accel, field_index, tau):
-    """D (k, 3, 3) and c (k, 3) m of the in-block offsets (module docstring) from the block's bias-corrected
-    readings gyro (n, 3) rad/s and accel (n, 3) m/s² at times t (n,) s: ΔR, Δv, Δp integrated forward from
-    the block's first sample (midpoint rotation, trapezoid specific force, as magfg.estimators.imu)."""
-    n, k = t.shape[0], field_index.shape[0]
-    dR = np.empty((n, 3, 3))
-    dv, dp = np.zeros((n, 3)), np.zeros((n, 3))
-    dR[0] = np.eye(3)
-    for j in range(n - 1):
-        dt = t[j + 1] - t[j]
-        step = _so3_exp(0.5 * (gyro[j] + gyro[j + 1]) * dt)
-        dR[j + 1] = mat3(dR[j], step)
-        a = mat3_vec(dR[j], 0.5 * (accel[j] + mat3_vec(step, accel[j + 1])))
-        dp[j + 1] = dp[j] + dv[j] * dt + 0.5 * a * dt * dt
-        dv[j + 1] = dv[j] + a * dt
-    D, c = np.empty((k, 3, 3)), np.empty((k, 3))
-    for q in range(k):
+def _offsets_from(dR, dv, dp, field_index, tau, D, c):
+    """The in-block offsets D (k, 3, 3) and c (k, 3) m (module docstring) of the configurations at
+    ``field_index`` (k,), τ (k,) s before the key, from ``_integrate_block``'s ΔR, Δv, Δp."""
+    n = dR.shape[0]
+    v, p, v_ik, p_ik, r = np.empty(3), np.empty(3), np.empty(3), np.empty(3), np.empty(3)
+    for q in range(field_index.shape[0]):
         i = field_index[q]
-        Ri_T = dR[i].T.copy()
-        D_T = mat3(Ri_T, dR[n - 1])  # ΔR_ik
-        D[q] = D_T.T
-        dv_ik = mat3_vec(Ri_T, dv[n - 1] - dv[i])
-        dp_ik = mat3_vec(Ri_T, dp[n - 1] - dp[i] - dv[i] * tau[q])
-        c[q] = mat3_vec(D[q], dv_ik * tau[q] - dp_ik)
+        for x in range(3):
+            for y in range(3):  # D = (R_iᵀ R_n)ᵀ
+                D[q, y, x] = dR[i, 0, x] * dR[n - 1, 0, y] + dR[i, 1, x] * dR[n - 1, 1, y] + dR[i, 2, x] * dR[n - 1, 2, y]
+        for x in range(3):
+            v[x] = dv[n - 1, x] - dv[i, x]
+            p[x] = dp[n - 1, x] - dp[i, x] - dv[i, x] * tau[q]
+        for x in range(3):  # Δv_ik, Δp_ik: R_iᵀ v, R_iᵀ p
+            v_ik[x] = dR[i, 0, x] * v[0] + dR[i, 1, x] * v[1] + dR[i, 2, x] * v[2]
+            p_ik[x] = dR[i, 0, x] * p[0] + dR[i, 1, x] * p[1] + dR[i, 2, x] * p[2]
+        for x in range(3):
+            r[x] = v_ik[x] * tau[q] - p_ik[x]
+        for x in range(3):
+            c[q, x] = D[q, x, 0] * r[0] + D[q, x, 1] * r[1] + D[q, x, 2] * r[2]
+
+
+@numba.njit(cache=True)
+def _imu_offsets(t, gyro, gyro_bias, accel, field_index, tau):
+    """D (k, 3, 3) and c (k, 3) m of the in-block offsets (module docstring) from the block's readings
+    gyro (n, 3) rad/s minus ``gyro_bias`` (3,) and bias-corrected accel (n, 3) m/s² at times t (n,) s."""
+    n, k = t.shape[0], field_index.shape[0]
+    dR, dv, dp = np.empty((n, 3, 3)), np.empty((n, 3)), np.empty((n, 3))
+    _integrate_block(t, gyro, gyro_bias, accel, dR, dv, dp, np.empty((3, 3)))
+    D, c = np.empty((k, 3, 3)), np.empty((k, 3))
+    _offsets_from(dR, dv, dp, field_index, tau, D, c)
     return D, c
 
 
@@ -140,20 +164,28 @@ def gyro_bias_sensitivity(block, bias=None):
 @numba.njit(cache=True)
 def _bias_sensitivity(t, gyro, gyro_bias, accel, field_index, tau, h):
     """``gyro_bias_sensitivity``'s S_rot, S_pos from the raw gyro readings (n, 3) rad/s, the bias
-    estimate (3,) rad/s and the bias-corrected accel (n, 3) m/s²: ``_imu_offsets`` at the bias ± h
-    along each axis (readings minus (bias ± h), as ``in_block_offsets`` subtracts a bias)."""
-    k = field_index.shape[0]
+    estimate (3,) rad/s and the bias-corrected accel (n, 3) m/s²: the offsets at the bias ± h along
+    each axis (readings minus (bias ± h), as ``in_block_offsets`` subtracts a bias), in one set of
+    scratch arrays."""
+    n, k = t.shape[0], field_index.shape[0]
+    dR, dv, dp, step = np.empty((n, 3, 3)), np.empty((n, 3)), np.empty((n, 3)), np.empty((3, 3))
+    D_plus, D_minus, c_plus, c_minus = np.empty((k, 3, 3)), np.empty((k, 3, 3)), np.empty((k, 3)), np.empty((k, 3))
     S_rot, S_pos = np.empty((k, 3, 3)), np.empty((k, 3, 3))
-    plus, minus = np.empty(3), np.empty(3)
+    plus, minus, M = np.empty(3), np.empty(3), np.empty((3, 3))
     for j in range(3):
         plus[:] = gyro_bias
         minus[:] = gyro_bias
         plus[j] = gyro_bias[j] + h
         minus[j] = gyro_bias[j] - h
-        D_plus, c_plus = _imu_offsets(t, gyro - plus, accel, field_index, tau)
-        D_minus, c_minus = _imu_offsets(t, gyro - minus, accel, field_index, tau)
+        _integrate_block(t, gyro, plus, accel, dR, dv, dp, step)
+        _offsets_from(dR, dv, dp, field_index, tau, D_plus, c_plus)
+        _integrate_block(t, gyro, minus, accel, dR, dv, dp, step)
+        _offsets_from(dR, dv, dp, field_index, tau, D_minus, c_minus)
         for q in range(k):
-            M = mat3(D_plus[q], D_minus[q].T.copy())  # a turn of 2h rad: its log is vee(M − Mᵀ)/2 to 1e-8
+            for x in range(3):  # M = D₊ D₋ᵀ, a turn of 2h rad: its log is vee(M − Mᵀ)/2 to 1e-8
+                for y in range(3):
+                    M[x, y] = D_plus[q, x, 0] * D_minus[q, y, 0] + D_plus[q, x, 1] * D_minus[q, y, 1] \
+                        + D_plus[q, x, 2] * D_minus[q, y, 2]
             S_rot[q, 0, j] = (M[2, 1] - M[1, 2]) / (4 * h)
             S_rot[q, 1, j] = (M[0, 2] - M[2, 0]) / (4 * h)
             S_rot[q, 2, j] = (M[1, 0] - M[0, 1]) / (4 * h)
