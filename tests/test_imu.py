@@ -8,7 +8,8 @@ import pytest
 from gtsam.symbol_shorthand import B, V, X
 
 from factors.lie import so3_log
-from magfg.estimators.imu import add_imu_chain, bias_prior_sigmas, preintegrate, preintegration_params
+from magfg.estimators.imu import (RunningPreintegration, add_imu_chain, bias_prior_sigmas, preintegrate,
+                                  preintegration_params)
 from magfg.sim.sensor_model import quantize_and_saturate, read_gyro
 from magfg.sim.sensor_motion import MotionSpec, random_pose, sensor_kinematics
 
@@ -123,3 +124,40 @@ def test_preintegration_runs_between_sample_times_only(rig):
         preintegrate(preintegration_params(rig), t, zeros, zeros, t[0], 0.5 * (t[3] + t[4]))
     with pytest.raises(ValueError, match="between two sample times"):
         preintegrate(preintegration_params(rig), t, zeros, zeros, t[5], t[5])
+
+
+def _same_preintegration(a, b):
+    for name in ("deltaRij", "deltaPij", "deltaVij", "preintMeasCov"):
+        left, right = getattr(a, name)(), getattr(b, name)()
+        left, right = (x.matrix() if hasattr(x, "matrix") else np.asarray(x) for x in (left, right))
+        np.testing.assert_array_equal(left, right, err_msg=name)
+
+
+def test_running_preintegration_is_the_blocks_preintegration(rig):
+    """Samples integrated one by one as they arrive give the block's preintegration to the bit;
+    asked for another span or bias, or after a non-finite reading, it gives none."""
+    t, k, _ = moving_truth(rig, 1.0, seed=4)
+    gyro, accel = k.angular_rate, specific_force(rig, k)
+    params = preintegration_params(rig)
+    bias = gtsam.imuBias.ConstantBias(np.array([0.02, -0.01, 0.03]), np.radians([0.3, -0.2, 0.1]))
+    running = RunningPreintegration(params)
+    first, last = 3, 23
+    running.start((t[first], gyro[first], accel[first]), bias)
+    for i in range(first + 1, last + 1):
+        running.add(t[i], gyro[i], accel[i])
+    _same_preintegration(running.take(t[first], t[last], bias), preintegrate(params, t, gyro, accel, t[first], t[last], bias))
+    assert running.take(t[first], t[last], bias) is None  # taken once
+
+    def integrated(readings, t_to=t[last], asked_bias=bias):
+        running.start((t[first], gyro[first], accel[first]), bias)
+        for i, g, a in readings:
+            running.add(t[i], g, a)
+        return running.take(t[first], t_to, asked_bias)
+
+    steps = [(i, gyro[i], accel[i]) for i in range(first + 1, last + 1)]
+    assert integrated(steps, t_to=t[last - 1]) is None
+    assert integrated(steps, asked_bias=gtsam.imuBias.ConstantBias()) is None
+    broken = list(steps)
+    broken[5] = (broken[5][0], np.array([np.nan, 0.0, 0.0]), broken[5][2])
+    assert integrated(broken) is None
+    assert integrated([s if j != 7 else (s[0], None, s[2]) for j, s in enumerate(steps)]) is None

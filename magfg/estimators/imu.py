@@ -17,11 +17,14 @@ sensor frame at t[i] (where GTSAM applies it), held for t[i+1] − t[i]. A zero-
 a sample: at 20 °/s it tilts the attitude 0.2° in 5 s and mis-rotates gravity by several mm/s².
 """
 
+import math
+
 import gtsam
+import numba
 import numpy as np
 from gtsam.symbol_shorthand import B, V, X
 
-from factors.lie import so3_exp
+from factors.compiled_rows import so3_exp_into
 
 NAV_KEYS = (X, V, B)  # key makers for pose, velocity and bias at pose index k
 
@@ -47,14 +50,76 @@ def preintegrate(params, t, gyro, accel, t_from, t_to, bias=None):
     if not (j < len(t) and t[i] == t_from and t[j] == t_to and i < j):
         raise ValueError(f"preintegration runs between two sample times, got {t_from} s to {t_to} s")
     pim = gtsam.PreintegratedCombinedMeasurements(params, bias or gtsam.imuBias.ConstantBias())
-    mean_gyro = 0.5 * (gyro[i:j] + gyro[i + 1:j + 1])
-    steps = np.diff(t[i:j + 1])
-    # reading i + 1 rotated into the sensor frame at t[i], where GTSAM applies the step's specific force
-    later = np.einsum("nij,nj->ni", so3_exp(mean_gyro * steps[:, None]), accel[i + 1:j + 1])
-    mean_accel = 0.5 * (accel[i:j] + later)
-    for a, w, dt in zip(mean_accel, mean_gyro, steps):
-        pim.integrateMeasurement(a, w, dt)
+    # writeable C-order copies: numba compiles its kernel anew for read-only or strided arrays
+    gyro, accel = np.array(gyro, dtype=float, order="C"), np.array(accel, dtype=float, order="C")
+    mean_accel, mean_gyro = np.empty(3), np.empty(3)
+    for k in range(i, j):
+        dt = t[k + 1] - t[k]
+        _trapezoid_step(gyro[k], accel[k], gyro[k + 1], accel[k + 1], dt, mean_accel, mean_gyro)
+        pim.integrateMeasurement(mean_accel, mean_gyro, dt)
     return pim
+
+
+@numba.njit(cache=True)
+def _trapezoid_step(gyro_0, accel_0, gyro_1, accel_1, dt, mean_accel, mean_gyro):
+    """The step between two readings (gyro rad/s, accel m/s², sensor frame) dt s apart, as GTSAM
+    integrates it (module docstring), into mean_accel, mean_gyro (3,): the mean rate, and the mean of
+    accel_0 and accel_1 rotated into the sensor frame at the first reading. Returns whether the step
+    is finite (it is not when a reading is not)."""
+    phi, step = np.empty(3), np.empty((3, 3))
+    for x in range(3):
+        mean_gyro[x] = 0.5 * (gyro_0[x] + gyro_1[x])
+        phi[x] = mean_gyro[x] * dt
+    so3_exp_into(phi, step)
+    finite = True
+    for x in range(3):
+        mean_accel[x] = 0.5 * (accel_0[x] + (step[x, 0] * accel_1[0] + step[x, 1] * accel_1[1] + step[x, 2] * accel_1[2]))
+        finite = finite and math.isfinite(mean_accel[x]) and math.isfinite(mean_gyro[x])
+    return finite
+
+
+class RunningPreintegration:
+    """``preintegrate`` of the readings since a key's sample, one step as each sample arrives, so
+    that a block's update only takes the result (integrating a block of 20 samples at its end cost
+    0.1–0.2 ms of the update's latency). The same steps in the same order as ``preintegrate``."""
+
+    def __init__(self, params):
+        self.params = params
+        self._pim = None
+        self._mean_accel, self._mean_gyro = np.empty(3), np.empty(3)  # a step's readings (scratch)
+
+    def start(self, reading, bias):
+        """Integrate from ``reading`` = (t s, gyro (3,) rad/s, accel (3,) m/s², sensor frame) about
+        ``bias`` (a ``ConstantBias``); None stops."""
+        self._pim = None if reading is None else gtsam.PreintegratedCombinedMeasurements(self.params, bias)
+        self._bias = bias
+        if reading is not None:
+            reading = (reading[0], np.array(reading[1], dtype=float), np.array(reading[2], dtype=float))
+        self._first = self._last = reading
+
+    def add(self, t, gyro, accel):
+        """One reading after the last: its step is integrated; one without a usable gyro or
+        accelerometer reading, or not later than the last, stops the integration."""
+        if self._pim is None:
+            return
+        last_t, last_gyro, last_accel = self._last
+        if gyro is None or accel is None or not t > last_t:
+            self._pim = None
+            return
+        gyro, accel = np.array(gyro, dtype=float), np.array(accel, dtype=float)  # writeable, as preintegrate's
+        if not _trapezoid_step(last_gyro, last_accel, gyro, accel, t - last_t, self._mean_accel, self._mean_gyro):
+            self._pim = None
+            return
+        self._pim.integrateMeasurement(self._mean_accel, self._mean_gyro, t - last_t)
+        self._last = (t, gyro, accel)
+
+    def take(self, t_from, t_to, bias):
+        """The preintegrated measurements from ``t_from`` to ``t_to`` (s) about ``bias``, or None when
+        that is not what was integrated; either way the integration stops."""
+        pim, self._pim = self._pim, None
+        if pim is None or self._first[0] != t_from or self._last[0] != t_to:
+            return None
+        return pim if np.array_equal(self._bias.vector(), bias.vector()) else None
 
 
 def add_imu_chain(graph, params, pose_times, t, gyro, accel, keys=NAV_KEYS, bias=None):

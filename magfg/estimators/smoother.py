@@ -59,7 +59,7 @@ import gtsam
 import numpy as np
 
 from magfg.estimators.blocks import BlockBuilder
-from magfg.estimators.imu import bias_prior_sigmas, preintegrate, preintegration_params
+from magfg.estimators.imu import RunningPreintegration, bias_prior_sigmas, preintegrate, preintegration_params
 from magfg.estimators.motion import (REST_PROCESS_NOISE_SCALE, REST_WINDOW, RestDetector, block_at_rest,
                                      compile_kernels, constant_velocity_factor, gyro_bias_sensitivity, imu_testable,
                                      in_block_offsets, moving_block_factor,
@@ -164,6 +164,7 @@ class FixedLagLocalizer:
         self.at_rest = None  # the rest detector's verdict on the latest block (None: no IMU readings)
         self._rest = RestDetector(rig.imu)
         self._imu_params = preintegration_params(rig)
+        self._preintegration = RunningPreintegration(self._imu_params)  # the IMU steps since the newest key
         self._reset_graph()
         _compile_kernels(rig, self.epm_moment)
 
@@ -184,6 +185,7 @@ class FixedLagLocalizer:
         self._start_prior = None  # a moving fix's weak pose prior on the first key (its window is left out of the graph)
         self._bias = gtsam.imuBias.ConstantBias()
         self._last_reading = None  # (t, gyro, accel) of the previous key's sample
+        self._preintegration.start(None, self._bias)
         self._imu_window = _EMPTY_IMU_WINDOW  # the latest (accel, gyro) readings, for the rest detector
         self._newest_factors = []
         self._recent = []  # (t, rig_error_terms) of the blocks within the lag: the rig errors' share of the covariance
@@ -239,6 +241,7 @@ class FixedLagLocalizer:
 
     def push(self, sample):
         self._builder.add(sample)
+        self._preintegration.add(sample.t, sample.gyro, sample.accel)
         if len(self._builder) < self.block:
             return None
         block = self._builder.build()
@@ -327,6 +330,8 @@ class FixedLagLocalizer:
             self._bias = self._smoother.calculateEstimateConstantBias(self._bias_key(self._last_key))
         if self._calibration is not None:
             self._calibration.update_guess(self._smoother)
+        if self.motion_model == "imu":  # the next block's IMU steps, about this bias, as its samples arrive
+            self._preintegration.start(self._last_reading, self._bias)
         self._newest_chi2, self._newest_rows = self._own_chi2()
         covariance = inflated(np.asarray(self._smoother.marginalCovariance(self._last_key)),
                               self._newest_chi2, self._newest_rows)
@@ -417,9 +422,11 @@ class FixedLagLocalizer:
                     np.maximum(sigmas, 1e-4))))
             elif imu_link:
                 last_t, last_gyro, last_accel = self._last_reading
-                pim = preintegrate(self._imu_params, np.concatenate([[last_t], block.t_samples]),
-                                   np.vstack([last_gyro, block.gyro]), np.vstack([last_accel, block.accel]),
-                                   last_t, block.t, self._bias)
+                pim = self._preintegration.take(last_t, block.t, self._bias)
+                if pim is None:  # this block's samples were not integrated as they came (after a search)
+                    pim = preintegrate(self._imu_params, np.concatenate([[last_t], block.t_samples]),
+                                       np.vstack([last_gyro, block.gyro]), np.vstack([last_accel, block.accel]),
+                                       last_t, block.t, self._bias)
                 graph.add(gtsam.CombinedImuFactor(previous, self._velocity_key(previous), key, velocity_key,
                                                   self._bias_key(previous), bias_key, pim))
                 state = pim.predict(gtsam.NavState(initial_pose.rotation(), initial_pose.translation(), velocity),
@@ -447,14 +454,17 @@ class FixedLagLocalizer:
             values.insert(velocity_key, velocity)
             stamps[velocity_key] = block.t
             if model == "imu":
-                values.insert(bias_key, self._bias)
+                # by keyword (here and for the pose): pybind tries Values.insert's 46 overloads in turn, and a
+                # ConstantBias given positionally meets 43 others' conversions first (67 µs; a Pose3 14 µs),
+                # by keyword only their argument names (21 µs; 6 µs)
+                values.insert(bias_key, constant_bias=self._bias)
                 stamps[bias_key] = block.t
         if previous is not None and (model == "random_walk" or tighten):
             sigmas = motion_noise(self.noise, dt, self.settings.process_noise_scale).sigmas()
             if tighten:  # the position held; the orientation too once the gyro bias is known (module docstring)
                 sigmas[3 if self._bias_unknown() else 0:] *= np.sqrt(self.settings.rest_process_noise_scale)
             graph.add(gtsam.BetweenFactorPose3(previous, key, gtsam.Pose3(), gtsam.noiseModel.Diagonal.Sigmas(sigmas)))
-        values.insert(key, initial_pose)
+        values.insert(key, pose3=initial_pose)
         stamps[key] = block.t
         if self._rig_key is not None:
             self._rig_key.add(graph, values, stamps, block.t)
@@ -534,6 +544,8 @@ def _compile_kernels(rig, epm_moment):
     for points in (1, WARM_UP_BATCH):
         rig.field_model(np.zeros((points, 3)), far, axis, epm_moment)
     compile_kernels(rig.field_model, far[0], axis[0], epm_moment, rig.gravity_world)
+    preintegrate(preintegration_params(rig), np.array([0.0, 0.02]), np.zeros((2, 3)), np.tile([0.0, 0.0, 9.81], (2, 1)),
+                 0.0, 0.02)
 
 
 def _information(covariance):
