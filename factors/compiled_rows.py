@@ -44,26 +44,6 @@ def kernel_spec(field_model):
 
 
 @numba.njit(cache=True)
-def mat3(a, b):
-    """a b of two 3 × 3 matrices, as plain loops (numba's @ calls BLAS: microseconds on 3 × 3)."""
-    out = np.zeros((3, 3))
-    for i in range(3):
-        for j in range(3):
-            for k in range(3):
-                out[i, j] += a[i, k] * b[k, j]
-    return out
-
-
-@numba.njit(cache=True)
-def mat3_vec(a, v):
-    """a v of a 3 × 3 matrix and a 3-vector."""
-    out = np.empty(3)
-    for i in range(3):
-        out[i] = a[i, 0] * v[0] + a[i, 1] * v[1] + a[i, 2] * v[2]
-    return out
-
-
-@numba.njit(cache=True)
 def so3_exp_into(phi, out):
     """out (3, 3) = Exp(φ) of a rotation vector (rad): Rodrigues, with ``factors.lie.so3_exp``'s series
     below 1e-8 rad; no allocation (kernels run it at every IMU sample)."""
@@ -82,45 +62,44 @@ def so3_exp_into(phi, out):
 
 @numba.njit(cache=True)
 def mat3_into(a, b, out):
-    """out = a b of 3 × 3 matrices (out must not alias a or b)."""
+    """out = a b of 3 × 3 matrices (out must not alias a or b), as plain loops (numba's @ calls BLAS:
+    microseconds on 3 × 3)."""
     for i in range(3):
         for j in range(3):
             out[i, j] = a[i, 0] * b[0, j] + a[i, 1] * b[1, j] + a[i, 2] * b[2, j]
 
 
 @numba.njit(cache=True)
-def dipole_kernel(r, moment_vector):
-    """Field (3,) T and gradient (3, 3) T/m of a dipole of moment vector μ0/4π·m (T·m³) at offset r (m)."""
+def dipole_into(r, moment_vector, field, gradient):
+    """Field (3,) T and gradient (3, 3) T/m of a dipole of moment vector μ0/4π·m (T·m³) at offset r (m),
+    into the given ``field`` and ``gradient``."""
     d2 = r[0] * r[0] + r[1] * r[1] + r[2] * r[2]
     inv_d2 = 1.0 / d2
     inv_d3 = inv_d2 * np.sqrt(inv_d2)
     r_dot_m = r[0] * moment_vector[0] + r[1] * moment_vector[1] + r[2] * moment_vector[2]
-    field = np.empty(3)
     for a in range(3):
         field[a] = inv_d3 * (3.0 * r_dot_m * inv_d2 * r[a] - moment_vector[a])
     k5 = 3.0 * inv_d3 * inv_d2
-    gradient = np.empty((3, 3))
     for a in range(3):
         h_a = moment_vector[a] - 2.5 * r_dot_m * inv_d2 * r[a]
         for b in range(3):
             h_b = moment_vector[b] - 2.5 * r_dot_m * inv_d2 * r[b]
             gradient[a, b] = k5 * (r[a] * h_b + h_a * r[b])
         gradient[a, a] += k5 * r_dot_m
-    return field, gradient
 
 
 @numba.njit(cache=True)
 def _dipole_sum(point, epm_position, epm_axis, scaled_moment, field, gradient):
     """Add the dipole field and gradient of every EPM at ``point`` into field (3,), gradient (3, 3);
     False if the point is (numerically) at a dipole centre."""
-    r, moment_vector = np.empty(3), np.empty(3)
+    r, moment_vector, f, g = np.empty(3), np.empty(3), np.empty(3), np.empty((3, 3))
     for j in range(epm_position.shape[0]):
         for a in range(3):
             r[a] = point[a] - epm_position[j, a]
             moment_vector[a] = scaled_moment[j] * epm_axis[j, a]
         if r[0] * r[0] + r[1] * r[1] + r[2] * r[2] < SINGULAR_DISTANCE * SINGULAR_DISTANCE:
             return False
-        f, g = dipole_kernel(r, moment_vector)
+        dipole_into(r, moment_vector, f, g)
         field += f
         gradient += g
     return True

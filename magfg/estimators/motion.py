@@ -33,8 +33,7 @@ import numba
 import numpy as np
 from scipy.stats import chi2
 
-from factors.compiled_rows import (kernel_spec, mat3, mat3_into, mat3_vec, raise_for_status, so3_exp_into,
-                                   summed_field_gradient)
+from factors.compiled_rows import kernel_spec, mat3_into, raise_for_status, so3_exp_into, summed_field_gradient
 from factors.gtsam_factors import LastLinearization, _fill_jacobian, pose_point
 from factors.lie import hat
 from factors.models import field_in_sensor
@@ -201,35 +200,42 @@ def sample_poses(R, p, v, offsets):
 
 
 @numba.njit(cache=True)
-def _hat(v):
-    return np.array([[0.0, -v[2], v[1]], [v[2], 0.0, -v[0]], [-v[1], v[0], 0.0]])
-
-
-@numba.njit(cache=True)
 def _moving_rows(R, p, v, tau, D, c, w, epm_position, epm_axis, epm_moment, kind, radius, length):
     """``moving_block_factor``'s predicted field (k, 3) T sensor frame, its Jacobians on the key's pose
     (k, 3, 6) and velocity (k, 3, 3), and a status code (``factors.compiled_rows``): the numbers of
-    ``sample_poses`` and ``factors.models.field_in_sensor`` chained as in the factor, compiled."""
+    ``sample_poses`` and ``factors.models.field_in_sensor`` chained as in the factor, compiled, with
+    3 × 3 scratch arrays instead of one allocation per product."""
     k = tau.shape[0]
     Ri = np.empty((k, 3, 3))
     points = np.empty((k, 3))
     for i in range(k):
-        Ri[i] = mat3(R, D[i])
+        mat3_into(R, D[i], Ri[i])
         for a in range(3):
             points[i, a] = p[a] + R[a, 0] * c[i, 0] + R[a, 1] * c[i, 1] + R[a, 2] * c[i, 2] - tau[i] * v[a] + w[i, a]
     field_world, gradient_world, status = summed_field_gradient(points, epm_position, epm_axis, epm_moment,
                                                                 kind, radius, length)
     field, J_pose, J_velocity = np.empty((k, 3)), np.empty((k, 3, 6)), np.empty((k, 3, 3))
+    A, J_v, J_vD = np.empty((3, 3)), np.empty((3, 3)), np.empty((3, 3))
     for i in range(k):
-        Ri_T = Ri[i].T.copy()
-        D_T = D[i].T.copy()
-        sensor = mat3_vec(Ri_T, field_world[i])
-        J_v = mat3(mat3(Ri_T, gradient_world[i]), Ri[i])  # d/d(translation along the sample's axes)
-        J_vD = mat3(J_v, D_T)
-        J_pose[i, :, :3] = mat3(_hat(sensor), D_T) - mat3(J_vD, _hat(c[i]))
-        J_pose[i, :, 3:] = J_vD
-        J_velocity[i] = -tau[i] * mat3(J_v, Ri_T)
-        field[i] = sensor
+        Q, G, f = Ri[i], gradient_world[i], field_world[i]
+        for x in range(3):  # the sensor-frame field Rᵢᵀ f, and A = Rᵢᵀ ∇B
+            field[i, x] = Q[0, x] * f[0] + Q[1, x] * f[1] + Q[2, x] * f[2]
+            for y in range(3):
+                A[x, y] = Q[0, x] * G[0, y] + Q[1, x] * G[1, y] + Q[2, x] * G[2, y]
+        mat3_into(A, Q, J_v)  # d/d(translation along the sample's axes)
+        for x in range(3):  # J_vD = J_v Dᵢᵀ
+            for y in range(3):
+                J_vD[x, y] = J_v[x, 0] * D[i, y, 0] + J_v[x, 1] * D[i, y, 1] + J_v[x, 2] * D[i, y, 2]
+        b0, b1, b2 = field[i, 0], field[i, 1], field[i, 2]
+        S = ((0.0, -b2, b1), (b2, 0.0, -b0), (-b1, b0, 0.0))  # [Rᵢᵀ f]×
+        c0, c1, c2 = c[i, 0], c[i, 1], c[i, 2]
+        C = ((0.0, -c2, c1), (c2, 0.0, -c0), (-c1, c0, 0.0))  # [cᵢ]×
+        for x in range(3):
+            for y in range(3):
+                turn = S[x][0] * D[i, y, 0] + S[x][1] * D[i, y, 1] + S[x][2] * D[i, y, 2]
+                J_pose[i, x, y] = turn - (J_vD[x, 0] * C[0][y] + J_vD[x, 1] * C[1][y] + J_vD[x, 2] * C[2][y])
+                J_pose[i, x, 3 + y] = J_vD[x, y]
+                J_velocity[i, x, y] = -tau[i] * (J_v[x, 0] * Q[y, 0] + J_v[x, 1] * Q[y, 1] + J_v[x, 2] * Q[y, 2])
     return field, J_pose, J_velocity, status
 
 

@@ -19,17 +19,28 @@ cost about 1 ms in every smoother update, mostly in the overhead of small-array 
 import numba
 import numpy as np
 
-from factors.compiled_rows import dipole_kernel, mat3, mat3_vec
+from factors.compiled_rows import dipole_into
 from factors.dipole import MU0_OVER_4PI
 
 
 @numba.njit(cache=True)
-def _perpendiculars(axis):
-    """Two unit vectors perpendicular to the unit ``axis`` and to each other."""
-    helper = np.array([1.0, 0.0, 0.0]) if abs(axis[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
-    first = np.cross(axis, helper)
-    first /= np.sqrt(first[0] * first[0] + first[1] * first[1] + first[2] * first[2])
-    return first, np.cross(axis, first)
+def _perpendiculars(axis, first, second):
+    """Two unit vectors perpendicular to the unit ``axis`` and to each other, into first, second (3,)."""
+    h0, h1 = (1.0, 0.0) if abs(axis[0]) < 0.9 else (0.0, 1.0)  # the helper (h0, h1, 0)
+    first[0], first[1], first[2] = axis[1] * 0.0 - axis[2] * h1, axis[2] * h0 - axis[0] * 0.0, axis[0] * h1 - axis[1] * h0
+    norm = np.sqrt(first[0] * first[0] + first[1] * first[1] + first[2] * first[2])
+    for a in range(3):
+        first[a] /= norm
+    second[0] = axis[1] * first[2] - axis[2] * first[1]
+    second[1] = axis[2] * first[0] - axis[0] * first[2]
+    second[2] = axis[0] * first[1] - axis[1] * first[0]
+
+
+@numba.njit(cache=True)
+def _sensor_frame(R, vector, out, sign=1.0):
+    """out (3,) = sign · Rᵀ vector."""
+    for x in range(3):
+        out[x] = sign * (R[0, x] * vector[0] + R[1, x] * vector[1] + R[2, x] * vector[2])
 
 
 @numba.njit(cache=True)
@@ -37,23 +48,40 @@ def _rows(R, p, epm_position, epm_axis, scaled_moment):
     k, m = epm_position.shape[0], epm_position.shape[1]
     J_pose = np.zeros((k, 3, 6))
     J_errors = np.zeros((k, 3, 6 * m + 9))
-    R_T = R.T.copy()
+    r, moment, field, tilted, sensor = np.empty(3), np.empty(3), np.empty(3), np.empty(3), np.empty(3)
+    first, second, column_out = np.empty(3), np.empty(3), np.empty(3)
+    gradient, unused, total_gradient, A = np.empty((3, 3)), np.empty((3, 3)), np.empty((3, 3)), np.empty((3, 3))
+    total = np.empty(3)
     for i in range(k):
-        total = np.zeros(3)
-        total_gradient = np.zeros((3, 3))
+        total[:] = 0.0
+        total_gradient[:] = 0.0
         for j in range(m):
-            r = p - epm_position[i, j]
             axis = epm_axis[i, j]
-            field, gradient = dipole_kernel(r, scaled_moment[j] * axis)
-            total += field
-            total_gradient += gradient
+            for a in range(3):
+                r[a] = p[a] - epm_position[i, j, a]
+                moment[a] = scaled_moment[j] * axis[a]
+            dipole_into(r, moment, field, gradient)
+            for a in range(3):
+                total[a] += field[a]
+                for b in range(3):
+                    total_gradient[a, b] += gradient[a, b]
             column = 6 * j
-            J_errors[i, :, column:column + 3] = -mat3(R_T, gradient)
-            J_errors[i, :, column + 3] = mat3_vec(R_T, field)
-            first, second = _perpendiculars(axis)
-            J_errors[i, :, column + 4] = mat3_vec(R_T, dipole_kernel(r, scaled_moment[j] * first)[0])
-            J_errors[i, :, column + 5] = mat3_vec(R_T, dipole_kernel(r, scaled_moment[j] * second)[0])
-        sensor = mat3_vec(R_T, total)
+            for y in range(3):  # −Rᵀ ∇B_j
+                for a in range(3):
+                    column_out[a] = gradient[a, y]
+                _sensor_frame(R, column_out, sensor, -1.0)
+                for x in range(3):
+                    J_errors[i, x, column + y] = sensor[x]
+            _sensor_frame(R, field, sensor)
+            J_errors[i, :, column + 3] = sensor
+            _perpendiculars(axis, first, second)
+            for offset, direction in ((4, first), (5, second)):
+                for a in range(3):
+                    moment[a] = scaled_moment[j] * direction[a]
+                dipole_into(r, moment, tilted, unused)
+                _sensor_frame(R, tilted, sensor)
+                J_errors[i, :, column + offset] = sensor
+        _sensor_frame(R, total, sensor)
         hall = 6 * m
         for c in range(3):
             J_errors[i, c, hall + 3 * c] = sensor[c]  # gain
@@ -66,7 +94,12 @@ def _rows(R, p, epm_position, epm_axis, scaled_moment):
         J_pose[i, 0, 1], J_pose[i, 0, 2] = -sensor[2], sensor[1]
         J_pose[i, 1, 0], J_pose[i, 1, 2] = sensor[2], -sensor[0]
         J_pose[i, 2, 0], J_pose[i, 2, 1] = -sensor[1], sensor[0]
-        J_pose[i, :, 3:] = mat3(mat3(R_T, total_gradient), R)
+        for x in range(3):
+            for y in range(3):
+                A[x, y] = R[0, x] * total_gradient[0, y] + R[1, x] * total_gradient[1, y] + R[2, x] * total_gradient[2, y]
+        for x in range(3):
+            for y in range(3):
+                J_pose[i, x, 3 + y] = A[x, 0] * R[0, y] + A[x, 1] * R[1, y] + A[x, 2] * R[2, y]
     return J_pose, J_errors
 
 
