@@ -239,11 +239,30 @@ def _moving_rows(R, p, v, tau, D, c, w, epm_position, epm_axis, epm_moment, kind
     return field, J_pose, J_velocity, status
 
 
+@numba.njit(cache=True)
+def _gyro_bias_rows(J_pose, c, S_rot, S_pos, out, first):
+    """out[:, :, first:first + 3] = (J_ω + J_v [cᵢ]×) S_rot + J_v S_pos: the rows' Jacobian on the gyro bias (rad/s)
+    from the pose Jacobian J_pose (k, 3, 6) = [J_ω, J_v] and ``gyro_bias_sensitivity``'s S (the key's
+    rotation columns also move cᵢ, which a turn of Dᵢ alone does not: hence the [cᵢ]× term)."""
+    M = np.empty((3, 3))
+    for i in range(J_pose.shape[0]):
+        c0, c1, c2 = c[i, 0], c[i, 1], c[i, 2]
+        C = ((0.0, -c2, c1), (c2, 0.0, -c0), (-c1, c0, 0.0))
+        for x in range(3):
+            for y in range(3):
+                M[x, y] = J_pose[i, x, y] + (J_pose[i, x, 3] * C[0][y] + J_pose[i, x, 4] * C[1][y]
+                                             + J_pose[i, x, 5] * C[2][y])
+        for x in range(3):
+            for y in range(3):
+                out[i, x, first + y] = (M[x, 0] * S_rot[i, 0, y] + M[x, 1] * S_rot[i, 1, y] + M[x, 2] * S_rot[i, 2, y]
+                                        + J_pose[i, x, 3] * S_pos[i, 0, y] + J_pose[i, x, 4] * S_pos[i, 1, y]
+                                        + J_pose[i, x, 5] * S_pos[i, 2, y])
+
+
 def compile_kernels(field_model, epm_position, epm_axis, epm_moment, gravity_world):
     """Linearize a moving-block factor once on a two-sample block (epm_position, epm_axis (m, 3)
-    world, away from the origin), with and without IMU offsets, and take its gyro-bias sensitivity,
-    so that numba compiles the kernels for the argument types a smoother passes, before any data
-    arrive."""
+    world, away from the origin), without IMU offsets and with them and their gyro-bias key, so that
+    numba compiles the kernels for the argument types a smoother passes, before any data arrive."""
     block = Block(t=0.02, mag=np.zeros((2, 3)), epm_position=np.tile(epm_position, (2, 1, 1)),
                   epm_axis=np.tile(epm_axis, (2, 1, 1)), up_sensor=None, accel_count=0, received=2,
                   t_samples=np.array([0.0, 0.02]), accel=np.tile([0.0, 0.0, 9.81], (2, 1)), gyro=np.zeros((2, 3)),
@@ -251,11 +270,12 @@ def compile_kernels(field_model, epm_position, epm_axis, epm_moment, gravity_wor
     values = gtsam.Values()
     values.insert(0, gtsam.Pose3())
     values.insert(1, np.zeros(3))
+    values.insert(2, gtsam.imuBias.ConstantBias())
+    gyro_bias = (2, *gyro_bias_sensitivity(block), gtsam.imuBias.ConstantBias())
     for with_imu in (False, True):
         offsets = in_block_offsets(block, gravity_world, with_imu=with_imu)
-        moving_block_factor(0, 1, block, offsets, np.asarray(epm_moment, dtype=float),
-                            gtsam.noiseModel.Unit.Create(6), field_model).linearize(values)
-    gyro_bias_sensitivity(block)
+        moving_block_factor(0, 1, block, offsets, np.asarray(epm_moment, dtype=float), gtsam.noiseModel.Unit.Create(6),
+                            field_model, gyro_bias=gyro_bias if with_imu else None).linearize(values)
 
 
 def moving_block_factor(pose_key, velocity_key, block, offsets, epm_moment, noise, field_model, rig_errors=None,
@@ -292,11 +312,10 @@ def moving_block_factor(pose_key, velocity_key, block, offsets, epm_moment, nois
 
     def bias_rows(J_pose):
         """The rows' Jacobian on the gyro-bias key's tangent, (3k, 3), or (3k, 6) for a ConstantBias
-        ([accelerometer, gyroscope]), from the pose Jacobian (k, 3, 6) (the key's rotation columns
-        also move cᵢ, which a turn of Dᵢ alone does not: hence the [cᵢ]× term)."""
-        J_rotation, J_translation = J_pose[..., :3], J_pose[..., 3:]
-        J = ((J_rotation + J_translation @ hat(c)) @ S_rot + J_translation @ S_pos).reshape(rows, 3)
-        return J if reference is None else np.hstack([np.zeros((rows, 3)), J])
+        ([accelerometer, gyroscope], the accelerometer's columns zero), from the pose Jacobian (k, 3, 6)."""
+        J = np.zeros((len(J_pose), 3, 3 if reference is None else 6))
+        _gyro_bias_rows(J_pose, c, S_rot, S_pos, J, J.shape[2] - 3)
+        return J.reshape(rows, -1)
 
     def bias_delta(values):
         """δb on the key's tangent: the Vector3 itself, or [0, gyroscope − the reference's]."""
