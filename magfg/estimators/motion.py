@@ -261,8 +261,9 @@ def _gyro_bias_rows(J_pose, c, S_rot, S_pos, out, first):
 
 def compile_kernels(field_model, epm_position, epm_axis, epm_moment, gravity_world):
     """Linearize a moving-block factor once on a two-sample block (epm_position, epm_axis (m, 3)
-    world, away from the origin), without IMU offsets and with them and their gyro-bias key, so that
-    numba compiles the kernels for the argument types a smoother passes, before any data arrive."""
+    world, away from the origin), without IMU offsets and with them and their gyro-bias key, and put
+    it to the rest test, so that numba compiles the kernels for the argument types a smoother passes,
+    before any data arrive."""
     block = Block(t=0.02, mag=np.zeros((2, 3)), epm_position=np.tile(epm_position, (2, 1, 1)),
                   epm_axis=np.tile(epm_axis, (2, 1, 1)), up_sensor=None, accel_count=0, received=2,
                   t_samples=np.array([0.0, 0.02]), accel=np.tile([0.0, 0.0, 9.81], (2, 1)), gyro=np.zeros((2, 3)),
@@ -276,6 +277,7 @@ def compile_kernels(field_model, epm_position, epm_axis, epm_moment, gravity_wor
         offsets = in_block_offsets(block, gravity_world, with_imu=with_imu)
         moving_block_factor(0, 1, block, offsets, np.asarray(epm_moment, dtype=float), gtsam.noiseModel.Unit.Create(6),
                             field_model, gyro_bias=gyro_bias if with_imu else None).linearize(values)
+    _rest_statistics(block.accel, block.gyro, np.zeros(3))
 
 
 def moving_block_factor(pose_key, velocity_key, block, offsets, epm_moment, noise, field_model, rig_errors=None,
@@ -412,21 +414,50 @@ class RestDetector:
         frame; without gyro readings only the accelerometer's); None for fewer than 2 samples.
         ``gyro_bias`` (3,) rad/s the current estimate, ``bias_known`` whether it has been estimated
         (else the turn-on spread is allowed for)."""
-        accel = np.asarray(accel, dtype=float)
+        accel = np.array(accel, dtype=float, order="C")
         if len(accel) < 2:
             return None
         n = len(accel)
-        scatter = np.sum((accel - accel.mean(axis=0)) ** 2) / self.accel_noise ** 2
+        gyro = _NO_GYRO if gyro is None else np.array(gyro, dtype=float, order="C")
+        bias = np.zeros(3) if gyro_bias is None else np.array(gyro_bias, dtype=float)
+        scatter, turn = _rest_statistics(accel, gyro, bias)
         if n not in self._scatter_thresholds:
             self._scatter_thresholds[n] = chi2.ppf(self.quantile, 3 * (n - 1))
-        if scatter > self._scatter_thresholds[n]:
+        if scatter / self.accel_noise ** 2 > self._scatter_thresholds[n]:
             return False
-        if gyro is None:
+        if not len(gyro):
             return True
-        bias = np.zeros(3) if gyro_bias is None else np.asarray(gyro_bias, dtype=float)
         bias_sigma = REST_GYRO_BIAS_SIGMA if bias_known else self.gyro_bias_sigma
         variance = self.gyro_noise ** 2 / n + bias_sigma ** 2
-        return bool(np.sum((np.mean(gyro, axis=0) - bias) ** 2) / variance <= self._gyro_threshold)
+        return bool(turn / variance <= self._gyro_threshold)
+
+
+_NO_GYRO = np.empty((0, 3))
+
+
+@numba.njit(cache=True)
+def _rest_statistics(accel, gyro, gyro_bias):
+    """(Σ |accelᵢ − mean|² (m²/s⁴), |mean gyro − bias|² (rad²/s²), 0 without gyro readings) of the
+    readings accel (n, 3), gyro (n, 3) or (0, 3), sensor frame."""
+    n = accel.shape[0]
+    mean = np.zeros(3)
+    for i in range(n):
+        for a in range(3):
+            mean[a] += accel[i, a]
+    scatter = 0.0
+    for i in range(n):
+        for a in range(3):
+            d = accel[i, a] - mean[a] / n
+            scatter += d * d
+    turn = 0.0
+    if gyro.shape[0]:
+        for a in range(3):
+            total = 0.0
+            for i in range(gyro.shape[0]):
+                total += gyro[i, a]
+            d = total / gyro.shape[0] - gyro_bias[a]
+            turn += d * d
+    return scatter, turn
 
 
 def imu_testable(block):

@@ -505,7 +505,7 @@ class FixedLagLocalizer:
             return None
         gyro = block.gyro if block.gyro is not None else np.full_like(block.accel, np.nan)
         keep = max(REST_WINDOW, self.block)
-        self._imu_window = tuple(np.concatenate([old, new])[-keep:]
+        self._imu_window = tuple(new[-keep:] if len(new) >= keep else np.concatenate([old, new])[-keep:]
                                  for old, new in zip(self._imu_window, (block.accel, gyro)))
         accel, gyro = self._imu_window
         gyro = None if np.isnan(gyro).any() else gyro  # a block without gyro readings in the window
