@@ -6,7 +6,7 @@ EKF covariances, error budgets — is read from that file; code holds no copies.
 
 import tomllib
 from dataclasses import dataclass, replace
-from functools import lru_cache
+from functools import cached_property, lru_cache
 from importlib import resources
 from pathlib import Path
 
@@ -160,13 +160,14 @@ class Rig:
         """Unit up direction (3,), world frame: −g/|g|."""
         return -self.gravity_world / np.linalg.norm(self.gravity_world)
 
-    @property
+    @cached_property
     def field_model(self):
         """The EPMs' world-frame field model the estimators use (``factors.field_model``); an
-        optimizer's trial point inside a magnet gets the dipole's field (``CylinderField``)."""
+        optimizer's trial point inside a magnet gets the dipole's field (``CylinderField``). Made
+        once per rig (a ``CylinderField`` costs 60 µs to make, and a smoother asks for it per block)."""
         return make_field_model(self.epm.field_model, self.epm.diameter / 2.0, self.epm.length, inside="dipole")
 
-    @property
+    @cached_property
     def true_field_model(self):
         """The same model refusing points inside a magnet: the physics a simulator draws from."""
         return make_field_model(self.epm.field_model, self.epm.diameter / 2.0, self.epm.length)
