@@ -65,59 +65,100 @@ def unit_direction(vector):
     return vector / norm if norm > 1e-9 else None
 
 
+class _Rows:
+    """Equal-shaped rows (m/s², T, m, ...) copied one at a time into a preallocated float array that
+    grows by doubling; ``take`` returns them as one array and starts over."""
+
+    def __init__(self):
+        self._array, self.count = None, 0
+
+    def append(self, row):
+        if self._array is None or self.count == len(self._array):
+            grown = np.empty((max(2 * self.count, 32),) + np.shape(row))
+            if self.count:
+                grown[:self.count] = self._array[:self.count]
+            self._array = grown
+        self._array[self.count] = row
+        self.count += 1
+
+    def take(self, row_shape):
+        """(count, *row_shape) array of the rows appended since the last take."""
+        rows = self._array[:self.count].copy() if self.count else np.empty((0,) + row_shape)
+        self.count = 0
+        return rows.reshape((-1,) + row_shape)
+
+
 class BlockBuilder:
     """Screens samples as they arrive (``add``) and packs them into a ``Block`` (``build``).
 
-    Screening each sample on arrival spreads its cost over the block instead of the
-    sample that completes it. ``account`` (a ``SampleAccount``) counts every sample.
+    Screening each sample on arrival, and copying its readings into the block's arrays, spreads
+    their cost over the block instead of the sample that completes it. ``account`` (a
+    ``SampleAccount``) counts every sample.
     """
 
     def __init__(self, screen, account=None):
         self.screen, self.account = screen, account
-        self._samples, self._field_ok, self._accel_ok, self._dropped = [], [], [], {}
+        self._mag, self._epm_position, self._epm_axis = _Rows(), _Rows(), _Rows()  # field-usable samples
+        self._accel, self._gyro = _Rows(), _Rows()  # every sample
+        self._start()
+
+    def _start(self):
+        self._t, self._field_ok, self._dropped = [], [], {}
+        self._accel_sum, self._accel_ok = np.zeros(3), 0  # of the usable accelerometer readings
+        self._epm_count = None  # m, from the block's first sample
+        self._all_gyro = True  # every sample has a gyro reading
         self._gyro_refused = 0  # samples whose gyro reading may not be integrated (saturated, non-finite)
 
     def __len__(self):
-        return len(self._samples)
+        return len(self._t)
 
     def add(self, sample, epm_reverted=False):
         """Screen ``sample`` and keep it; ``epm_reverted``: it lies inside an EPM step undone later."""
         verdict = self.screen.check(sample, epm_reverted)
         if self.account is not None:
             self.account.record(sample, verdict)
-        self._samples.append(sample)
+        if self._epm_count is None:
+            self._epm_count = np.shape(sample.epm_position)[0]
         if verdict.field is None:
-            self._field_ok.append(len(self._samples) - 1)
+            self._field_ok.append(len(self._t))
+            self._mag.append(sample.mag)
+            self._epm_position.append(sample.epm_position)
+            self._epm_axis.append(sample.epm_axis)
         else:
             self._dropped[verdict.field] = self._dropped.get(verdict.field, 0) + 1
+        self._t.append(sample.t)
+        self._accel.append(sample.accel)
         if verdict.accel is None:
-            self._accel_ok.append(sample.accel)
+            self._accel_sum += sample.accel
+            self._accel_ok += 1
+        if sample.gyro is None:
+            self._all_gyro = False
+        elif self._all_gyro:
+            self._gyro.append(sample.gyro)
         self._gyro_refused += verdict.gyro is not None
 
     def build(self):
         """The ``Block`` of the samples added since the last build (at least one)."""
-        samples, accel_ok = self._samples, self._accel_ok
-        mag_ok = [samples[i] for i in self._field_ok]
-        up = unit_direction(np.sum(accel_ok, axis=0)) if accel_ok else None
-        gyro = None if any(s.gyro is None for s in samples) else np.array([s.gyro for s in samples], dtype=float)
-        m = np.shape(samples[0].epm_position)[0]
+        up = unit_direction(self._accel_sum) if self._accel_ok else None
+        gyro = self._gyro.take((3,))
+        gyro = gyro if self._all_gyro else None
+        m = self._epm_count
         block = Block(
-            t=samples[-1].t,
-            mag=np.array([s.mag for s in mag_ok], dtype=float).reshape(-1, 3),
-            epm_position=np.array([s.epm_position for s in mag_ok], dtype=float).reshape(-1, m, 3),
-            epm_axis=np.array([s.epm_axis for s in mag_ok], dtype=float).reshape(-1, m, 3),
+            t=self._t[-1],
+            mag=self._mag.take((3,)),
+            epm_position=self._epm_position.take((m, 3)),
+            epm_axis=self._epm_axis.take((m, 3)),
             up_sensor=up,
-            accel_count=len(accel_ok) if up is not None else 0,
-            received=len(samples),
+            accel_count=self._accel_ok if up is not None else 0,
+            received=len(self._t),
             dropped=self._dropped,
-            t_samples=np.array([s.t for s in samples], dtype=float),
-            accel=np.array([s.accel for s in samples], dtype=float),
+            t_samples=np.array(self._t, dtype=float),
+            accel=self._accel.take((3,)),
             gyro=gyro,
             field_index=np.array(self._field_ok, dtype=int),
-            imu_ok=gyro is not None and len(accel_ok) == len(samples) and not self._gyro_refused,
+            imu_ok=gyro is not None and self._accel_ok == len(self._t) and not self._gyro_refused,
         )
-        self._samples, self._field_ok, self._accel_ok, self._dropped = [], [], [], {}
-        self._gyro_refused = 0
+        self._start()
         return block
 
 
