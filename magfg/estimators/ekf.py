@@ -24,7 +24,7 @@ from factors.compiled_rows import warm_up_configuration
 from magfg.core.estimate import POOR_FIT, Estimate
 from magfg.core.sample import SampleAccount
 from magfg.estimators.outliers import SampleScreen
-from magfg.estimators.quality import QualityGate, assess_estimate, reduced_chi2
+from magfg.estimators.quality import QualityGate, assess_estimate, reduced_chi2, worst_sigmas
 
 DIVERGENCE_RADIUS = 2.0  # m from the workspace centre: an estimate beyond this has diverged
 MIN_EPM_DISTANCE = 0.01  # m: an estimate this close to an EPM centre has diverged
@@ -382,6 +382,7 @@ def _compile_kernel(rig, epm_moment):
     an online filter is built and not in the first block of a live session."""
     far, axis = warm_up_configuration(len(epm_moment))
     BatchedEKF(rig, 1, epm_moment).update(np.array([[[0.0, 0.0, 9.81]]]), np.full((1, 1, 3), 1e-6), far, axis)
+    worst_sigmas(np.eye(6), EKF_GATE)  # every block's estimate is judged
 
 
 class PaperEKF:

@@ -15,6 +15,7 @@ one is ``poor_fit``, whatever its own fit.
 
 from dataclasses import dataclass
 
+import numba
 import numpy as np
 
 from factors.lie import so3_log
@@ -69,18 +70,34 @@ def worst_sigmas(information, gate):
 
     A singular or non-finite information gives infinite σ.
     """
-    information = np.asarray(information, dtype=float)
+    return _worst_sigmas(np.array(information, dtype=float, order="C"), float(gate.max_rotation_sigma),
+                         float(gate.max_position_sigma))
+
+
+@numba.njit(cache=True)
+def _worst_sigmas(information, rotation_limit, position_limit):
+    """``worst_sigmas`` compiled (its numpy version cost 60 µs of every smoother block): the
+    eigendecomposition of D Λ D (module docstring); the covariance in the scaled tangent is
+    V diag(1/λ) Vᵀ, and the σ are the largest eigenvalues' roots of its rotation and position blocks."""
     if not np.all(np.isfinite(information)):
         return np.inf, np.inf
-    scale = np.array([gate.max_rotation_sigma] * 3 + [gate.max_position_sigma] * 3)
-    eigenvalues, vectors = np.linalg.eigh(scale[:, None] * information * scale[None, :])
+    scale = np.empty(6)
+    scale[:3], scale[3:] = rotation_limit, position_limit
+    scaled = np.empty((6, 6))
+    for i in range(6):
+        for j in range(6):
+            scaled[i, j] = scale[i] * information[i, j] * scale[j]
+    eigenvalues, vectors = np.linalg.eigh(scaled)
     if eigenvalues[0] <= 0:
         return np.inf, np.inf
-    # Covariance in the scaled tangent is V diag(1/λ) Vᵀ; its rotation and position blocks.
-    covariance = (vectors / eigenvalues) @ vectors.T
-    rotation = gate.max_rotation_sigma * np.sqrt(np.linalg.eigvalsh(covariance[:3, :3]).max())
-    position = gate.max_position_sigma * np.sqrt(np.linalg.eigvalsh(covariance[3:, 3:]).max())
-    return rotation, position
+    rotation, position = np.zeros((3, 3)), np.zeros((3, 3))
+    for i in range(3):
+        for j in range(3):
+            for k in range(6):
+                rotation[i, j] += vectors[i, k] * vectors[j, k] / eigenvalues[k]
+                position[i, j] += vectors[3 + i, k] * vectors[3 + j, k] / eigenvalues[k]
+    return (rotation_limit * np.sqrt(np.linalg.eigvalsh(rotation).max()),
+            position_limit * np.sqrt(np.linalg.eigvalsh(position).max()))
 
 
 def assess(chi2, rows, information, gate=QualityGate()):

@@ -74,7 +74,8 @@ from magfg.estimators.outliers import SampleScreen
 from magfg.estimators.rig_sensitivity import rig_error_information, rig_error_rows
 from magfg.estimators.rig_state import KEY_CHARACTER as RIG_KEY_CHARACTER
 from magfg.estimators.rig_state import RELINEARIZE_NEVER, RigErrorKey, estimated_columns
-from magfg.estimators.quality import BLOCK_GATE, MAX_REDUCED_CHI2, QualityGate, assess_estimate, inflated
+from magfg.estimators.quality import (BLOCK_GATE, MAX_REDUCED_CHI2, QualityGate, assess_estimate, inflated,
+                                      worst_sigmas)
 from magfg.estimators.self_calibration import CalibrationChain, calibrated_block_factors, require_params
 from magfg.core.sample import SampleAccount
 
@@ -546,6 +547,7 @@ def _compile_kernels(rig, epm_moment):
     compile_kernels(rig.field_model, far[0], axis[0], epm_moment, rig.gravity_world)
     preintegrate(preintegration_params(rig), np.array([0.0, 0.02]), np.zeros((2, 3)), np.tile([0.0, 0.0, 9.81], (2, 1)),
                  0.0, 0.02)
+    worst_sigmas(np.eye(6), BLOCK_GATE)
 
 
 def _information(covariance):
