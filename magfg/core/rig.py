@@ -6,7 +6,7 @@ EKF covariances, error budgets — is read from that file; code holds no copies.
 
 import tomllib
 from dataclasses import dataclass, replace
-from functools import cached_property, lru_cache
+from functools import lru_cache
 from importlib import resources
 from pathlib import Path
 
@@ -160,17 +160,16 @@ class Rig:
         """Unit up direction (3,), world frame: −g/|g|."""
         return -self.gravity_world / np.linalg.norm(self.gravity_world)
 
-    @cached_property
+    @property
     def field_model(self):
         """The EPMs' world-frame field model the estimators use (``factors.field_model``); an
-        optimizer's trial point inside a magnet gets the dipole's field (``CylinderField``). Made
-        once per rig (a ``CylinderField`` costs 60 µs to make, and a smoother asks for it per block)."""
-        return make_field_model(self.epm.field_model, self.epm.diameter / 2.0, self.epm.length, inside="dipole")
+        optimizer's trial point inside a magnet gets the dipole's field (``CylinderField``)."""
+        return _field_model(self.epm.field_model, self.epm.diameter / 2.0, self.epm.length, "dipole")
 
-    @cached_property
+    @property
     def true_field_model(self):
         """The same model refusing points inside a magnet: the physics a simulator draws from."""
-        return make_field_model(self.epm.field_model, self.epm.diameter / 2.0, self.epm.length)
+        return _field_model(self.epm.field_model, self.epm.diameter / 2.0, self.epm.length, "raise")
 
     def with_field_model(self, name):
         """This rig with the EPMs' field model replaced by ``name`` ("cylinder" or "dipole")."""
@@ -212,6 +211,14 @@ class Rig:
             raise ValueError(
                 f"unknown error budget {name!r}; rig.toml defines {sorted(self.error_budgets)}"
             ) from None
+
+
+@lru_cache(maxsize=16)
+def _field_model(name, radius, length, inside):
+    """``make_field_model``, made once per geometry: a ``CylinderField`` costs 60 µs to make, and a
+    smoother asks its rig for the model at every block. (A cache on the rig itself would change
+    its pickle, and with it the studies' cache keys, once the model had been asked for.)"""
+    return make_field_model(name, radius, length, inside=inside)
 
 
 class RigFileError(ValueError):
