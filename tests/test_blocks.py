@@ -103,3 +103,14 @@ def test_a_saturated_gyro_reading_keeps_its_block_out_of_the_imu_chain_and_is_co
     for sample in recording.samples():
         smoother.push(sample)
     assert smoother.account.degraded == account.degraded and smoother.account.used == account.used
+
+
+def test_a_block_refuses_a_sample_whose_readings_change_shape(base):
+    """A sample with one EPM fewer than the block's others is refused by name, not broadcast into the
+    block's arrays (its one EPM row would silently stand for both)."""
+    samples = list(base.samples())[:5]
+    short = replace(samples[3], epm_position=samples[3].epm_position[:1], epm_axis=samples[3].epm_axis[:1])
+    assert samples[0].epm_position.shape == (2, 3)
+    with pytest.raises(ValueError, match=r"shape \(1, 3\) in a block of readings of shape \(2, 3\)"):
+        make_block(samples[:3] + [short] + samples[4:])
+    assert make_block(samples).epm_position.shape == (5, 2, 3)

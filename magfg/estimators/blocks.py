@@ -73,8 +73,11 @@ class _Rows:
         self._array, self.count = None, 0
 
     def append(self, row):
-        if self._array is None or self.count == len(self._array):
-            grown = np.empty((max(2 * self.count, 32),) + np.shape(row))
+        shape = np.shape(row)
+        if self.count and shape != self._array.shape[1:]:  # numpy would broadcast some of them silently
+            raise ValueError(f"a reading of shape {shape} in a block of readings of shape {self._array.shape[1:]}")
+        if self._array is None or self.count == len(self._array) or shape != self._array.shape[1:]:
+            grown = np.empty((max(2 * self.count, 32),) + shape)
             if self.count:
                 grown[:self.count] = self._array[:self.count]
             self._array = grown
