@@ -304,3 +304,26 @@ def test_a_file_that_is_not_a_bag_is_a_clear_error(tmp_path, capsys):
     assert "not a readable ROS bag" in capsys.readouterr().err
     assert main(["import", str(tmp_path / "none"), "--out", str(tmp_path / "r.h5"), *TOPIC_FLAGS]) == 2
     assert "no such bag" in capsys.readouterr().err
+
+
+def test_readings_at_a_sensors_rail_are_flagged_saturated_again(recording, tmp_path, rig):
+    """A bag carries no saturation flags: readings at the magnetometer's ±50 mT or the LSM6DS3's
+    int16 rail (32767 LSB of 0.061 mg, below its nominal ±2 g) come back flagged and counted; one
+    LSB below the rail does not."""
+    clipped = recording.mag.copy()
+    clipped[[3, 17], 1] = rig.magnetometer.range
+    clipped[21, 0] = -rig.magnetometer.range
+    clipped[25, 2] = rig.magnetometer.range - rig.magnetometer.lsb
+    accel = recording.accel.copy()
+    accel[30, 2] = 32767 * rig.imu.accel_lsb
+    accel[31, 2] = 32766 * rig.imu.accel_lsb
+    assert 32767 * rig.imu.accel_lsb < rig.imu.accel_range
+    sensor_bag(tmp_path / "bag", replace(recording, mag=clipped, accel=accel))
+    back, report = import_bag(tmp_path / "bag", SENSOR_BAG_MAP, rig)
+    assert np.flatnonzero(back.mag_saturated).tolist() == [3, 17, 21]
+    assert np.flatnonzero(back.accel_saturated).tolist() == [30]
+    assert not back.gyro_saturated.any()
+    assert "magnetometer: 3 reading(s) at the range's rail, flagged saturated" in report.notes
+    assert "accelerometer: 1 reading(s) at the range's rail, flagged saturated" in report.notes
+    samples = list(back.samples())
+    assert samples[3].mag_saturated and not samples[25].mag_saturated and samples[30].accel_saturated

@@ -5,9 +5,11 @@ one within the map's tolerance; each EPM's pose and the tracker's are interpolat
 SE(3) at the stamp (``magfg.io.rosbag_align``). A sample without one of them is dropped
 and counted by reason; so are messages with non-finite values or a non-unit quaternion.
 Streams whose stamps are out of order are sorted (counted); repeated stamps keep the
-first message (counted). Units are checked: a ``MagneticField`` beyond twice the
-magnetometer's range is not in tesla (µT and Gauss bags are refused, with words), and
-the recording's own checks refuse an accelerometer in g and positions in mm.
+first message (counted). A bag carries no saturation flags: a reading with an axis at its
+sensor's rail (``at_rail``) is flagged saturated again, and counted in the report. Units are
+checked: a ``MagneticField`` beyond twice the magnetometer's range is not in tesla (µT and
+Gauss bags are refused, with words), and the recording's own checks refuse an accelerometer in
+g and positions in mm.
 """
 
 from collections import Counter
@@ -231,6 +233,17 @@ def _check_field_units(field, topic, field_range):
                        "µT (multiply by 1e-6) or Gauss (multiply by 1e-4); convert it before importing")
 
 
+INT16_MAX = 32767  # the sensors' output registers are int16
+
+
+def at_rail(values, full_range, lsb):
+    """(N,) bool: readings (N, 3) with an axis at the sensor's rail, the smaller of its range and
+    the int16 output's reach (e.g. the LSM6DS3's ±2 g ends at 32767 × 0.061 mg), within half an
+    LSB. A bag carries no saturation flags, and a clipped reading would otherwise pass as a good one."""
+    rail = min(float(full_range), INT16_MAX * float(lsb)) - 0.5 * float(lsb)
+    return np.any(np.abs(values) >= rail, axis=-1)
+
+
 def _pose_at(stream, anchor, tolerance_ns):
     i0, i1, w, ok = bracket(anchor, stream.stamps, tolerance_ns)
     R, p = interpolate_se3(_rotations(stream.values["quaternion"]), stream.values["position"], i0, i1, w)
@@ -296,9 +309,15 @@ def _recording(path, topics, rig, stamps, field, imu, epm_position, epm_axis, tr
         report.notes.append("IMU: angular velocity unknown (covariance[0] = -1) on some readings: written without gyro")
     m = epm_position.shape[1]
     moment = np.full(m, rig.epm.moment) if topics.moments is None else np.asarray(topics.moments, dtype=float)
+    flags = {"mag_saturated": at_rail(field, rig.magnetometer.range, rig.magnetometer.lsb),
+             "accel_saturated": at_rail(imu["accel"], rig.imu.accel_range, rig.imu.accel_lsb),
+             "gyro_saturated": None if gyro is None else at_rail(gyro, rig.imu.gyro_range, rig.imu.gyro_lsb)}
+    for sensor, flagged in zip(("magnetometer", "accelerometer", "gyroscope"), flags.values()):
+        if flagged is not None and flagged.any():
+            report.notes.append(f"{sensor}: {np.count_nonzero(flagged)} reading(s) at the range's rail, flagged saturated")
     recording = Recording(
         t=stamps / 1e9, accel=imu["accel"], mag=field, epm_position=epm_position, epm_axis=epm_axis,
-        epm_moment=moment, gravity=np.asarray(rig.gravity_world, dtype=float), gyro=gyro,
+        epm_moment=moment, gravity=np.asarray(rig.gravity_world, dtype=float), gyro=gyro, **flags,
         truth_position=None if truth is None else truth[1],
         truth_orientation=None if truth is None else Rotation.from_matrix(truth[0]).as_quat(scalar_first=True),
         attrs={"source": "magfg import", "bag": str(path), "epm_axis": topics.epm_axis})
