@@ -73,7 +73,8 @@ def _trapezoid_step(gyro_0, accel_0, gyro_1, accel_1, dt, mean_accel, mean_gyro)
     so3_exp_into(phi, step)
     finite = True
     for x in range(3):
-        mean_accel[x] = 0.5 * (accel_0[x] + (step[x, 0] * accel_1[0] + step[x, 1] * accel_1[1] + step[x, 2] * accel_1[2]))
+        rotated = step[x, 0] * accel_1[0] + step[x, 1] * accel_1[1] + step[x, 2] * accel_1[2]
+        mean_accel[x] = 0.5 * (accel_0[x] + rotated)
         finite = finite and math.isfinite(mean_accel[x]) and math.isfinite(mean_gyro[x])
     return finite
 
