@@ -23,7 +23,7 @@ def sample(i):
     return Sample(t=0.02 * i, accel=np.array([0.0, 0.1 * (i % 7), 9.81]), mag=np.array([1e-3, -1e-6 * i, 2e-4]),
                   epm_position=np.array([[0.25, 0.001 * (i % 100), 0.0], [-0.25, 0.0, 0.02]]),
                   epm_axis=np.array([[0.0, 0.0, 1.0], [0.6, 0.8, 0.0]]), gyro=np.array([0.0, 0.0, 1e-3 * (i % 5)]),
-                  mag_saturated=i % 11 == 0, accel_saturated=i % 13 == 0)
+                  mag_saturated=i % 11 == 0, accel_saturated=i % 13 == 0, gyro_saturated=i % 17 == 3)
 
 
 def check_prefix(recording, n):
@@ -35,6 +35,7 @@ def check_prefix(recording, n):
     np.testing.assert_array_equal(recording.gyro, [s.gyro for s in expected])
     np.testing.assert_array_equal(recording.mag_saturated, [s.mag_saturated for s in expected])
     np.testing.assert_array_equal(recording.accel_saturated, [s.accel_saturated for s in expected])
+    np.testing.assert_array_equal(recording.flags("gyro_saturated"), [s.gyro_saturated for s in expected])
 
 
 def test_chunks_append_and_read_back_exactly_with_truth_and_attributes(tmp_path):

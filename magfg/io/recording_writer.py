@@ -9,9 +9,9 @@ make a killed writer's file unopenable without h5clear); HDF5 writes its metadat
 when flushed, so between flushes the file on disk is the one of the last flush plus
 unreferenced bytes at its end. Each chunk is validated before it is written (shapes,
 finiteness, time order, units), so no invalid sample reaches the file. The optional ``gyro``
-dataset is written when the samples carry gyro readings (the first sample decides); a sample
-that differs from the first in that is refused, since a missing reading written as zero would
-read back as a sensor that does not turn.
+dataset and its saturation flags are written when the samples carry gyro readings (the first
+sample decides); a sample that differs from the first in that is refused, since a missing
+reading written as zero would read back as a sensor that does not turn.
 """
 
 import h5py
@@ -72,6 +72,7 @@ class RecordingWriter:
             gyro=np.array([s.gyro for s in samples], dtype=float) if self._has_gyro else None,
             mag_saturated=np.array([bool(s.mag_saturated) for s in samples]),
             accel_saturated=np.array([bool(s.accel_saturated) for s in samples]),
+            gyro_saturated=np.array([bool(s.gyro_saturated) for s in samples]) if self._has_gyro else None,
         )
         if self.truth is not None:
             rotation, position = self.truth(rec.t)
@@ -83,7 +84,8 @@ class RecordingWriter:
         return rec
 
     def _datasets(self, rec):
-        return {"t": rec.t, "accel": rec.accel, "mag": rec.mag, **({} if rec.gyro is None else {"gyro": rec.gyro}),
+        gyro = {} if rec.gyro is None else {"gyro": rec.gyro, "flags/gyro_saturated": rec.gyro_saturated}
+        return {"t": rec.t, "accel": rec.accel, "mag": rec.mag, **gyro,
                 "epm/position": rec.epm_position, "epm/axis": rec.epm_axis,
                 "flags/mag_saturated": rec.mag_saturated, "flags/accel_saturated": rec.accel_saturated,
                 **({} if rec.truth_position is None else
