@@ -233,14 +233,11 @@ def _check_field_units(field, topic, field_range):
                        "µT (multiply by 1e-6) or Gauss (multiply by 1e-4); convert it before importing")
 
 
-INT16_MAX = 32767  # the sensors' output registers are int16
-
-
 def at_rail(values, full_range, lsb):
     """(N,) bool: readings (N, 3) with an axis at the sensor's rail, the smaller of its range and
     the int16 output's reach (e.g. the LSM6DS3's ±2 g ends at 32767 × 0.061 mg), within half an
     LSB. A bag carries no saturation flags, and a clipped reading would otherwise pass as a good one."""
-    rail = min(float(full_range), INT16_MAX * float(lsb)) - 0.5 * float(lsb)
+    rail = min(float(full_range), np.iinfo(np.int16).max * float(lsb)) - 0.5 * float(lsb)  # int16 registers
     return np.any(np.abs(values) >= rail, axis=-1)
 
 
