@@ -12,7 +12,7 @@ from magfg.estimators.batch import batch_refine
 from magfg.estimators.blocks import blocks_of
 from magfg.estimators.initializer import GlobalInitializer, InitResult
 from magfg.estimators.blocks import merge_blocks
-from magfg.estimators.motion import (RestClock, gyro_bias_sensitivity, in_block_offsets, moving_block_factor,
+from magfg.estimators.motion import (RestClock, accel_bias_sensitivity, gyro_bias_sensitivity, in_block_offsets, moving_block_factor,
                                      resolve_motion_model, sample_poses)
 from magfg.estimators.smoother import FixedLagLocalizer, SmootherSettings
 from magfg.sim.sensor_motion import MotionSpec
@@ -192,6 +192,49 @@ def test_the_rows_follow_the_gyro_bias_to_first_order(rig):
     J_bias = rows(used, gyro_bias=(3, *sensitivity, used)).linearize(with_bias).jacobian()[0][:, -6:]
     np.testing.assert_allclose(J_bias[:, 3:], J_vector, rtol=1e-9, atol=1e-12)  # [accelerometer, gyroscope]
     assert not J_bias[:, :3].any()
+
+
+def test_the_offsets_follow_the_accelerometer_bias_exactly_and_the_rows_to_first_order(rig):
+    """The same window, its offsets integrated with an accelerometer bias 0.01 m/s² per axis (the
+    realistic budget's σ) off the truth: cᵢ is linear in the bias-corrected specific force, so the sensitivity carries the offsets
+    to the true bias's exactly; the rows, with the chain's ConstantBias at the truth, follow them to
+    first order (within 5 % of the difference's effect: 3 mm at the window's start), and their
+    Jacobian's accelerometer columns are central differences of the rows in the key's accelerometer part."""
+    recording = moving_recording(1, 0.01, 20.0, seconds=2.0)
+    window = merge_blocks(blocks_of(recording, rig.block, rig=rig)[2:4])
+    true_bias = gtsam.imuBias.ConstantBias(recording.truth_rig_accel_bias, recording.attrs["truth_gyro_bias"])
+    used = gtsam.imuBias.ConstantBias(true_bias.accelerometer() - np.array([0.01, -0.01, 0.01]), true_bias.gyroscope())
+    k = int(np.searchsorted(recording.t, window.t))
+    values = gtsam.Values()
+    values.insert(1, gtsam.Pose3(gtsam.Rot3(rotation_at(recording, k)), recording.truth_position[k]))
+    values.insert(2, (recording.truth_position[k + 1] - recording.truth_position[k - 1]) * rig.rate / 2.0)
+    noise = gtsam.noiseModel.Unit.Create(3 * window.n_configurations)
+
+    def rows(bias, **key):
+        offsets = in_block_offsets(window, rig.gravity_world, bias)
+        return moving_block_factor(1, 2, window, offsets, recording.epm_moment, noise, rig.field_model, **key)
+
+    S_acc = accel_bias_sensitivity(window, used)
+    c_true, c_used = in_block_offsets(window, rig.gravity_world, true_bias)[2], in_block_offsets(window, rig.gravity_world, used)[2]
+    np.testing.assert_allclose(c_used + S_acc @ (true_bias.accelerometer() - used.accelerometer()), c_true,
+                               rtol=0, atol=1e-12 * np.abs(c_true - c_used).max())
+    key = (3, *gyro_bias_sensitivity(window, used), used, S_acc)
+    exact, stale = rows(true_bias).unwhitenedError(values), rows(used).unwhitenedError(values)
+    with_bias = gtsam.Values(values)
+    with_bias.insert(3, true_bias)
+    followed = rows(used, gyro_bias=key).unwhitenedError(with_bias)
+    assert np.linalg.norm(exact - stale) > 1e-5  # T: far above the field noise
+    assert np.linalg.norm(followed - exact) < 0.05 * np.linalg.norm(exact - stale)
+    J = rows(used, gyro_bias=key).linearize(with_bias).jacobian()[0][:, -6:-3]
+    h = 1e-4
+    for axis in range(3):
+        step = np.eye(3)[axis] * h
+        shifted = [gtsam.Values(values) for _ in range(2)]
+        for sign, v in zip((1, -1), shifted):
+            v.insert(3, gtsam.imuBias.ConstantBias(true_bias.accelerometer() + sign * step, true_bias.gyroscope()))
+        numeric = (rows(used, gyro_bias=key).whitenedError(shifted[0])
+                   - rows(used, gyro_bias=key).whitenedError(shifted[1])) / (2 * h)
+        np.testing.assert_allclose(J[:, axis], numeric, rtol=1e-6, atol=1e-12)
 
 
 @pytest.mark.parametrize("seed", [0, 1, 6])

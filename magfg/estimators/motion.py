@@ -193,6 +193,40 @@ def _bias_sensitivity(t, gyro, gyro_bias, accel, field_index, tau, h):
     return S_rot, S_pos
 
 
+def accel_bias_sensitivity(block, bias=None):
+    """S_acc (k, 3, 3): how the block's in-block offsets cᵢ (m, key frame) move with the accelerometer
+    bias under them (per m/s², sensor frame), about ``bias``'s gyroscope part. cᵢ is linear in the
+    bias-corrected specific force, so this is exact: −cᵢ of a constant unit reading along each axis.
+    A bias error of δb moves cᵢ by about ½ δb τᵢ²: a small shift per block, but the same in every
+    block of the lag, where it looks like an acceleration; with offsets frozen at the bias of the
+    block's insertion, the IMU chain's bias and velocity followed it, 9–13 mm off at σ 1–2 mm
+    (benchmarks/bench_moving.py, runs 7 and 42 at 10 mm/s, 22 at 30 mm/s)."""
+    bias = bias or gtsam.imuBias.ConstantBias()
+    tau = block.t - block.t_field
+    return _accel_sensitivity(np.asarray(block.t_samples, dtype=float), np.asarray(block.gyro, dtype=float),
+                              np.asarray(bias.gyroscope(), dtype=float), np.asarray(block.field_index, dtype=np.int64),
+                              np.asarray(tau, dtype=float))
+
+
+@numba.njit(cache=True)
+def _accel_sensitivity(t, gyro, gyro_bias, field_index, tau):
+    """``accel_bias_sensitivity``'s S_acc from the raw gyro readings (n, 3) rad/s and the gyro bias
+    estimate (3,) rad/s, in one set of scratch arrays."""
+    n, k = t.shape[0], field_index.shape[0]
+    dR, dv, dp, step = np.empty((n, 3, 3)), np.empty((n, 3)), np.empty((n, 3)), np.empty((3, 3))
+    unit, D, c = np.zeros((n, 3)), np.empty((k, 3, 3)), np.empty((k, 3))
+    S_acc = np.empty((k, 3, 3))
+    for j in range(3):
+        unit[:, :] = 0.0
+        unit[:, j] = 1.0
+        _integrate_block(t, gyro, gyro_bias, unit, dR, dv, dp, step)
+        _offsets_from(dR, dv, dp, field_index, tau, D, c)
+        for q in range(k):
+            for a in range(3):
+                S_acc[q, a, j] = -c[q, a]
+    return S_acc
+
+
 def sample_poses(R, p, v, offsets):
     """World-from-sensor poses (k, 3, 3), (k, 3) of the configurations, from the key (R, p, v)."""
     tau, D, c, w = offsets
@@ -259,6 +293,17 @@ def _gyro_bias_rows(J_pose, c, S_rot, S_pos, out, first):
                                         + J_pose[i, x, 5] * S_pos[i, 2, y])
 
 
+@numba.njit(cache=True)
+def _accel_bias_rows(J_pose, S_acc, out):
+    """out[:, :, :3] = J_v S_acc: the rows' Jacobian on the accelerometer bias (m/s²) from the pose
+    Jacobian J_pose (k, 3, 6) = [J_ω, J_v] and ``accel_bias_sensitivity``'s S_acc (a bias moves cᵢ only)."""
+    for i in range(J_pose.shape[0]):
+        for x in range(3):
+            for y in range(3):
+                out[i, x, y] = (J_pose[i, x, 3] * S_acc[i, 0, y] + J_pose[i, x, 4] * S_acc[i, 1, y]
+                                + J_pose[i, x, 5] * S_acc[i, 2, y])
+
+
 def compile_kernels(field_model, epm_position, epm_axis, epm_moment, gravity_world):
     """Linearize a moving-block factor once on a two-sample block (epm_position, epm_axis (m, 3)
     world, away from the origin), without IMU offsets and with them and their gyro-bias key, and put
@@ -272,7 +317,7 @@ def compile_kernels(field_model, epm_position, epm_axis, epm_moment, gravity_wor
     values.insert(0, gtsam.Pose3())
     values.insert(1, np.zeros(3))
     values.insert(2, gtsam.imuBias.ConstantBias())
-    gyro_bias = (2, *gyro_bias_sensitivity(block), gtsam.imuBias.ConstantBias())
+    gyro_bias = (2, *gyro_bias_sensitivity(block), gtsam.imuBias.ConstantBias(), accel_bias_sensitivity(block))
     for with_imu in (False, True):
         offsets = in_block_offsets(block, gravity_world, with_imu=with_imu)
         moving_block_factor(0, 1, block, offsets, np.asarray(epm_moment, dtype=float), gtsam.noiseModel.Unit.Create(6),
@@ -292,7 +337,10 @@ def moving_block_factor(pose_key, velocity_key, block, offsets, epm_moment, nois
     configuration's pose to first order (Dᵢ → Exp(S_rot δb) Dᵢ, cᵢ → cᵢ + S_pos δb), chained through
     the rows' pose Jacobian at each linearization. reference None: the key is a Vector3 δb; else the
     ConstantBias the offsets used, and the key is the graph's ConstantBias (δb = its gyroscope − the
-    reference's), so a block's offsets follow the bias the IMU chain estimates after it was added."""
+    reference's), so a block's offsets follow the bias the IMU chain estimates after it was added.
+    With a ConstantBias, a fifth entry S_acc (``accel_bias_sensitivity``) makes them follow its
+    accelerometer part too (cᵢ → cᵢ + S_acc δa, δa = its accelerometer − the reference's: exact in cᵢ,
+    and the rows follow to first order through their pose Jacobian, as for the gyro bias)."""
     measured = np.array(block.mag, dtype=float)
     epm_position, epm_axis = np.array(block.epm_position, dtype=float), np.array(block.epm_axis, dtype=float)
     epm_moment = np.array(epm_moment, dtype=float)
@@ -309,6 +357,9 @@ def moving_block_factor(pose_key, velocity_key, block, offsets, epm_moment, nois
         keys.append(gyro_bias[0])
         S_rot, S_pos = (np.array(S, dtype=float) for S in gyro_bias[1:3])
         reference = gyro_bias[3] if len(gyro_bias) > 3 else None
+        S_acc = np.array(gyro_bias[4], dtype=float) if len(gyro_bias) > 4 else None
+        if S_acc is not None and reference is None:
+            raise ValueError("the accelerometer-bias sensitivity needs a ConstantBias key (a reference bias)")
     spec = kernel_spec(field_model)
     last = LastLinearization()
 
@@ -317,13 +368,18 @@ def moving_block_factor(pose_key, velocity_key, block, offsets, epm_moment, nois
         ([accelerometer, gyroscope], the accelerometer's columns zero), from the pose Jacobian (k, 3, 6)."""
         J = np.zeros((len(J_pose), 3, 3 if reference is None else 6))
         _gyro_bias_rows(J_pose, c, S_rot, S_pos, J, J.shape[2] - 3)
+        if S_acc is not None:
+            _accel_bias_rows(J_pose, S_acc, J)
         return J.reshape(rows, -1)
 
     def bias_delta(values):
-        """δb on the key's tangent: the Vector3 itself, or [0, gyroscope − the reference's]."""
+        """δb on the key's tangent: the Vector3 itself, or [accelerometer − the reference's (0 without
+        S_acc), gyroscope − the reference's]."""
         if reference is None:
             return values.atVector(keys[-1])
-        return np.concatenate([np.zeros(3), values.atConstantBias(keys[-1]).gyroscope() - reference.gyroscope()])
+        bias = values.atConstantBias(keys[-1])
+        accel = bias.accelerometer() - reference.accelerometer() if S_acc is not None else np.zeros(3)
+        return np.concatenate([accel, bias.gyroscope() - reference.gyroscope()])
 
     def linearized(R, p, v):
         if spec is not None:

@@ -65,10 +65,9 @@ import numpy as np
 
 from magfg.estimators.blocks import BlockBuilder
 from magfg.estimators.imu import RunningPreintegration, bias_prior_sigmas, preintegrate, preintegration_params
-from magfg.estimators.motion import (REST_PROCESS_NOISE_SCALE, REST_WINDOW, RestDetector, block_at_rest,
-                                     compile_kernels, constant_velocity_factor, gyro_bias_sensitivity, imu_testable,
-                                     in_block_offsets, moving_block_factor,
-                                     resolve_motion_model)
+from magfg.estimators.motion import (REST_PROCESS_NOISE_SCALE, REST_WINDOW, RestDetector, accel_bias_sensitivity,
+                                     block_at_rest, compile_kernels, constant_velocity_factor, gyro_bias_sensitivity,
+                                     imu_testable, in_block_offsets, moving_block_factor, resolve_motion_model)
 from factors.compiled_rows import warm_up_configuration
 from factors.gtsam_factors import gravity_factor, noise_model
 from magfg.core.estimate import Estimate
@@ -405,9 +404,10 @@ class FixedLagLocalizer:
             if block.n_configurations:
                 offsets = in_block_offsets(block, self.rig.gravity_world, self._bias, with_imu=imu_link)
                 sigmas = noise_model(self.noise.field_sigmas(block.mag).ravel(), self.settings.robust)
-                # the offsets follow the chain's gyro bias estimate (first order) after the block is added; a
+                # the offsets follow the chain's bias estimate (gyro: first order; accelerometer: exact) after the block is added; a
                 # graph's first block has no chain to estimate it (there the key would only loosen the pose)
-                gyro_bias = ((bias_key, *gyro_bias_sensitivity(block, self._bias), self._bias)
+                gyro_bias = ((bias_key, *gyro_bias_sensitivity(block, self._bias), self._bias,
+                              accel_bias_sensitivity(block, self._bias))
                              if imu_link and previous is not None else None)
                 factors.append(moving_block_factor(key, velocity_key, block, offsets, self.epm_moment, sigmas,
                                                    self.rig.field_model, self._rig_errors(block, index, initial_pose),
