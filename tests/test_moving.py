@@ -34,7 +34,7 @@ class TrueStart:
         return 0
 
     def search(self, blocks, seed=None, moving=False, bias=None):
-        return Found(self.solve(blocks, moving), self.recording, blocks[0].t)
+        return Found(self.solve(blocks, moving))
 
     def solve(self, blocks, moving=False):
         i = int(np.searchsorted(self.recording.t, blocks[-1].t))
@@ -44,19 +44,15 @@ class TrueStart:
 
 
 class Found:
-    """A decided ``Search``: ``advance`` returns its result whatever the budget, ``pose_at`` the true pose."""
+    """A decided ``Search``: ``advance`` returns its result whatever the budget."""
 
     units = 0.0
 
-    def __init__(self, result, recording, window_start):
-        self.result, self.recording, self.window_start = result, recording, window_start
+    def __init__(self, result):
+        self.result = result
 
     def advance(self, budget):
         return self.result
-
-    def pose_at(self, t):
-        i = int(np.searchsorted(self.recording.t, t, side="right")) - 1
-        return rotation_at(self.recording, i), self.recording.truth_position[i]
 
 
 def moving_recording(seed, speed, turn_deg, seconds=8.0, stop=0.0):
@@ -246,17 +242,11 @@ def test_a_moving_window_is_fixed_at_its_end_with_its_velocity(rig, seed):
     initializer = GlobalInitializer(rig, recording.epm_moment)
     i = int(np.searchsorted(recording.t, window[-1].t))
     true_velocity = (recording.truth_position[i + 1] - recording.truth_position[i - 1]) * rig.rate / 2.0
-    search = initializer.search(window, moving=True)
-    moving = search.advance(np.inf)
+    moving = initializer.search(window, moving=True).advance(np.inf)
     assert moving.ok, moving.reason
     assert np.linalg.norm(moving.position - recording.truth_position[i]) < 6e-3
     assert np.linalg.norm(gtsam.Rot3.Logmap(gtsam.Rot3(rotation_at(recording, i).T @ moving.rotation))) < np.radians(4.0)
     assert np.linalg.norm(moving.velocity - true_velocity) < 0.015
-    # carried back along the window's IMU offsets to its first block's end, 9 mm and 18° from its last
-    R_start, p_start = search.pose_at(window[0].t)
-    j = int(np.searchsorted(recording.t, window[0].t))
-    assert np.linalg.norm(p_start - recording.truth_position[j]) < 6e-3
-    assert np.linalg.norm(gtsam.Rot3.Logmap(gtsam.Rot3(rotation_at(recording, j).T @ R_start))) < np.radians(4.0)
     static = initializer.search(window).advance(np.inf)
     assert not static.ok or np.linalg.norm(static.position - recording.truth_position[i]) > 0.01
 

@@ -49,7 +49,7 @@ from factors.gtsam_factors import gravity_factor, noise_model
 from magfg.estimators.blocks import merge_blocks, unit_direction
 from magfg.estimators.graph_factors import block_factors
 from magfg.estimators.imu import bias_prior_sigmas
-from magfg.estimators.motion import gyro_bias_sensitivity, in_block_offsets, moving_block_factor, sample_poses
+from magfg.estimators.motion import gyro_bias_sensitivity, in_block_offsets, moving_block_factor
 from magfg.estimators.noise import graph_noise
 from magfg.estimators.quality import MAX_REDUCED_CHI2
 
@@ -291,7 +291,6 @@ class Search:
     def __init__(self, initializer, blocks, seed=None, moving=False, bias=None):
         self.initializer = initializer
         self.window = merge_blocks(blocks)
-        self.window_start = blocks[0].t  # s: the time of the window's first block
         self.moving = bool(moving)
         # What steps 1-3 see: the readings in the frame of the key (the window's last sample).
         self.view = self.window
@@ -312,16 +311,6 @@ class Search:
         self.last_piece = None
         self._steps = self._attempt(seed)
         self._next = next(self._steps)
-
-    def pose_at(self, t):
-        """(R (3, 3) world from sensor, p (3,) m world) of a decided moving window's fix at the window's
-        last configuration at or before ``t`` s (its first if none is): the fix carried back along the
-        window's IMU offsets (``motion.sample_poses``), about the bias the offsets were integrated with."""
-        if not self.moving or self.result is None or self.result.velocity is None:
-            raise ValueError("pose_at needs a decided moving window with a fix")
-        index = max(int(np.searchsorted(self.window.t_field, t, side="right")) - 1, 0)
-        R, p = sample_poses(self.result.rotation, self.result.position, self.result.velocity, self.offsets)
-        return R[index], p[index]
 
     @property
     def next_cost(self):

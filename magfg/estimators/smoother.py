@@ -22,13 +22,8 @@ No prior pose is needed: until the first fix, blocks are collected and the
 the block's duration in compute, ``InitializerSettings.budget_fraction``), so the search never
 makes the smoother fall behind the data. While the IMU says the sensor moves (the rest detector on
 the newest block), the search runs on the latest ``moving_init_window`` s only, with the window's
-motion modelled (``GlobalInitializer.search(moving=True)``). With the IMU the graph then starts at
-the window's first block, its pose the fix carried back along the window's IMU offsets
-(``Search.pose_at``), and takes all the window's blocks: starting at the window's end with a weak
-prior from the fix left the window's information out of the graph, and a 10 mm/s sensor's first ok
-estimate came 2–4 s later (bench_moving runs 4, 31, 46 at 10 mm/s: 6.0, 5.2, 5.6 s → 2.4, 3.6, 5.6 s).
-Without a gyro the window's blocks are bridged at constant velocity only, so the graph starts at
-the end of that window with the fix's velocity and a weak prior from the fix (``START_PRIOR_SCALE``). If
+motion modelled (``GlobalInitializer.search(moving=True)``), and the graph starts at the end of
+that window with the fix's velocity and a weak prior from the fix (``START_PRIOR_SCALE``). If
 tracking is lost (the newest blocks fit far worse than the noise model allows, e.g. after a large
 unmodelled motion), the smoother restarts the search with the most recent blocks, trying the last
 good pose first.
@@ -282,7 +277,7 @@ class FixedLagLocalizer:
             spent += self._attempt.units - used
             if result is None:
                 break
-            self.last_init, attempt, self._attempt = result, self._attempt, None
+            self.last_init, self._attempt = result, None
             if not result.ok and self._attempt_end == block.t:
                 break  # that window held this block already: wait for new data
         self.search_units += spent
@@ -291,13 +286,7 @@ class FixedLagLocalizer:
             return None
         pose = gtsam.Pose3(gtsam.Rot3(result.rotation), result.position)
         pending, self._pending = self._pending, []
-        if result.velocity is not None and self.motion_model == "imu":
-            # The window's blocks go into the graph, chained by the IMU from the first one, whose pose is
-            # the fix carried back along the window's offsets: the chain keeps what the window measured.
-            pending = [b for b in pending if b.t >= attempt.window_start]
-            pose = gtsam.Pose3(*(f(x) for f, x in zip((gtsam.Rot3, np.asarray), attempt.pose_at(pending[0].t))))
-            self._start_velocity = result.velocity
-        elif result.velocity is not None:  # the fix is the pose at the end of its window: the graph starts there
+        if result.velocity is not None:  # the fix is the pose at the end of its window: the graph starts there
             pending = [b for b in pending if b.t >= self._attempt_end]
             self._start_velocity = result.velocity
             # A weak prior from the window (σ × START_PRIOR_SCALE) keeps the first key determined when its own
