@@ -16,6 +16,10 @@ time the block is added. The gyro bias matters more than its turn suggests: 0.3 
 Dᵢ by 4 mrad but leaks gravity into the integrated specific force, moving cᵢ by about g δb τ³/6 = 4 mm,
 tens of µT. So the rows follow the gyro bias to first order (``gyro_bias_sensitivity``): in the smoother
 the chain's bias key, in a moving search window a bias key of its own with the turn-on bias as prior.
+In the smoother they follow the chain's accelerometer bias too (``accel_bias_sensitivity``): its error
+δb moves cᵢ by about ½ δb τᵢ², alike in every block of the lag, where it looks like an acceleration.
+(In the search window a key for it, under the budget's prior, made the fixes no better: tried on the
+moving benchmark's late fixes, they came 0.4–1.2 s later.)
 Without a gyro ("constant_velocity"): Dᵢ = I, cᵢ = 0 and no gravity term, pᵢ = p_k − v_k τᵢ.
 ``moving_block_factor`` evaluates every sample's field at its pose, its Jacobian chained to the
 key's pose (right perturbation, as ``factors.models``) and velocity.
