@@ -154,17 +154,13 @@ def test_static_smoother_is_within_1_3_of_the_static_batch(rig):
     assert np.median(ratios) < 1.3
 
 
-def test_the_rows_follow_the_gyro_bias_to_first_order(rig):
-    """A 0.8 s window at 10 mm/s and 20 °/s, its offsets integrated with a gyro bias 0.3-0.4 °/s off
-    the truth: the rows, with the bias key at that difference, are the rows integrated with the true
-    bias to within 5 % of the difference's effect (here 2 mT: gravity leaking into the integrated
-    specific force moves the poses by millimetres; the rest is second order), whether the key is a
-    Vector3 or the chain's ConstantBias."""
+def turning_window(rig):
+    """A 0.8 s window at 10 mm/s and 20 °/s: (window, its true IMU bias, Values with the true pose (key
+    1) and velocity (key 2) at its end, rows(bias, **key): its moving-block factor, offsets integrated
+    with ``bias``)."""
     recording = moving_recording(1, 0.01, 20.0, seconds=2.0)
     window = merge_blocks(blocks_of(recording, rig.block, rig=rig)[2:4])
     true_bias = gtsam.imuBias.ConstantBias(recording.truth_rig_accel_bias, recording.attrs["truth_gyro_bias"])
-    error = np.radians([0.3, -0.2, 0.4])
-    used = gtsam.imuBias.ConstantBias(true_bias.accelerometer(), true_bias.gyroscope() - error)
     k = int(np.searchsorted(recording.t, window.t))
     values = gtsam.Values()
     values.insert(1, gtsam.Pose3(gtsam.Rot3(rotation_at(recording, k)), recording.truth_position[k]))
@@ -175,6 +171,18 @@ def test_the_rows_follow_the_gyro_bias_to_first_order(rig):
         offsets = in_block_offsets(window, rig.gravity_world, bias)
         return moving_block_factor(1, 2, window, offsets, recording.epm_moment, noise, rig.field_model, **key)
 
+    return window, true_bias, values, rows
+
+
+def test_the_rows_follow_the_gyro_bias_to_first_order(rig):
+    """A 0.8 s window at 10 mm/s and 20 °/s, its offsets integrated with a gyro bias 0.3-0.4 °/s off
+    the truth: the rows, with the bias key at that difference, are the rows integrated with the true
+    bias to within 5 % of the difference's effect (here 2 mT: gravity leaking into the integrated
+    specific force moves the poses by millimetres; the rest is second order), whether the key is a
+    Vector3 or the chain's ConstantBias."""
+    window, true_bias, values, rows = turning_window(rig)
+    error = np.radians([0.3, -0.2, 0.4])
+    used = gtsam.imuBias.ConstantBias(true_bias.accelerometer(), true_bias.gyroscope() - error)
     exact, stale = rows(true_bias).unwhitenedError(values), rows(used).unwhitenedError(values)
     assert np.linalg.norm(exact - stale) > 1e-5  # T: far above the field noise
     sensitivity = gyro_bias_sensitivity(window, used)
@@ -192,26 +200,14 @@ def test_the_rows_follow_the_gyro_bias_to_first_order(rig):
 
 def test_the_offsets_follow_the_accelerometer_bias_exactly_and_the_rows_to_first_order(rig):
     """The same window, its offsets integrated with an accelerometer bias 0.01 m/s² per axis (the
-    realistic budget's σ) off the truth: cᵢ is linear in the bias-corrected specific force, so the sensitivity carries the offsets
-    to the true bias's exactly; the rows, with the chain's ConstantBias at the truth, follow them to
+    realistic budget's σ) off the truth: cᵢ is linear in the bias-corrected specific force, so the
+    sensitivity carries the offsets to the true bias's exactly; the rows, with the chain's ConstantBias at the truth, follow them to
     first order (within 5 % of the difference's effect: 3 mm at the window's start), and their
     Jacobian's accelerometer columns are central differences of the rows in the key's accelerometer part."""
-    recording = moving_recording(1, 0.01, 20.0, seconds=2.0)
-    window = merge_blocks(blocks_of(recording, rig.block, rig=rig)[2:4])
-    true_bias = gtsam.imuBias.ConstantBias(recording.truth_rig_accel_bias, recording.attrs["truth_gyro_bias"])
+    window, true_bias, values, rows = turning_window(rig)
     used = gtsam.imuBias.ConstantBias(true_bias.accelerometer() - np.array([0.01, -0.01, 0.01]), true_bias.gyroscope())
-    k = int(np.searchsorted(recording.t, window.t))
-    values = gtsam.Values()
-    values.insert(1, gtsam.Pose3(gtsam.Rot3(rotation_at(recording, k)), recording.truth_position[k]))
-    values.insert(2, (recording.truth_position[k + 1] - recording.truth_position[k - 1]) * rig.rate / 2.0)
-    noise = gtsam.noiseModel.Unit.Create(3 * window.n_configurations)
-
-    def rows(bias, **key):
-        offsets = in_block_offsets(window, rig.gravity_world, bias)
-        return moving_block_factor(1, 2, window, offsets, recording.epm_moment, noise, rig.field_model, **key)
-
     S_acc = accel_bias_sensitivity(window, used)
-    c_true, c_used = in_block_offsets(window, rig.gravity_world, true_bias)[2], in_block_offsets(window, rig.gravity_world, used)[2]
+    c_true, c_used = (in_block_offsets(window, rig.gravity_world, bias)[2] for bias in (true_bias, used))
     np.testing.assert_allclose(c_used + S_acc @ (true_bias.accelerometer() - used.accelerometer()), c_true,
                                rtol=0, atol=1e-12 * np.abs(c_true - c_used).max())
     key = (3, *gyro_bias_sensitivity(window, used), used, S_acc)
