@@ -190,10 +190,10 @@ def test_the_rows_follow_the_gyro_bias_to_first_order(rig):
     with_vector.insert(3, error)
     with_bias.insert(3, true_bias)
     for key_values, key in ((with_vector, (3, *sensitivity)), (with_bias, (3, *sensitivity, used))):
-        followed = rows(used, gyro_bias=key).unwhitenedError(key_values)
+        followed = rows(used, bias_sensitivity=key).unwhitenedError(key_values)
         assert np.linalg.norm(followed - exact) < 0.05 * np.linalg.norm(exact - stale)
-    J_vector = rows(used, gyro_bias=(3, *sensitivity)).linearize(with_vector).jacobian()[0][:, -3:]
-    J_bias = rows(used, gyro_bias=(3, *sensitivity, used)).linearize(with_bias).jacobian()[0][:, -6:]
+    J_vector = rows(used, bias_sensitivity=(3, *sensitivity)).linearize(with_vector).jacobian()[0][:, -3:]
+    J_bias = rows(used, bias_sensitivity=(3, *sensitivity, used)).linearize(with_bias).jacobian()[0][:, -6:]
     np.testing.assert_allclose(J_bias[:, 3:], J_vector, rtol=1e-9, atol=1e-12)  # [accelerometer, gyroscope]
     assert not J_bias[:, :3].any()
 
@@ -214,18 +214,18 @@ def test_the_offsets_follow_the_accelerometer_bias_exactly_and_the_rows_to_first
     exact, stale = rows(true_bias).unwhitenedError(values), rows(used).unwhitenedError(values)
     with_bias = gtsam.Values(values)
     with_bias.insert(3, true_bias)
-    followed = rows(used, gyro_bias=key).unwhitenedError(with_bias)
+    followed = rows(used, bias_sensitivity=key).unwhitenedError(with_bias)
     assert np.linalg.norm(exact - stale) > 1e-5  # T: far above the field noise
     assert np.linalg.norm(followed - exact) < 0.05 * np.linalg.norm(exact - stale)
-    J = rows(used, gyro_bias=key).linearize(with_bias).jacobian()[0][:, -6:-3]
+    J = rows(used, bias_sensitivity=key).linearize(with_bias).jacobian()[0][:, -6:-3]
     h = 1e-4
     for axis in range(3):
         step = np.eye(3)[axis] * h
         shifted = [gtsam.Values(values) for _ in range(2)]
         for sign, v in zip((1, -1), shifted):
             v.insert(3, gtsam.imuBias.ConstantBias(true_bias.accelerometer() + sign * step, true_bias.gyroscope()))
-        numeric = (rows(used, gyro_bias=key).whitenedError(shifted[0])
-                   - rows(used, gyro_bias=key).whitenedError(shifted[1])) / (2 * h)
+        numeric = (rows(used, bias_sensitivity=key).whitenedError(shifted[0])
+                   - rows(used, bias_sensitivity=key).whitenedError(shifted[1])) / (2 * h)
         np.testing.assert_allclose(J[:, axis], numeric, rtol=1e-6, atol=1e-12)
 
 

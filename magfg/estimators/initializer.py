@@ -347,7 +347,7 @@ class Search:
         sigmas = noise_model(ini.noise.field_sigmas(window.mag).ravel())
         gyro_bias = None if self.gyro_bias is None or not with_gyro_bias else (GYRO_BIAS_KEY, *self.gyro_bias)
         graph.add(moving_block_factor(POSE_KEY, VELOCITY_KEY, window, self.offsets, ini.epm_moment, sigmas,
-                                      ini.field_model, gyro_bias=gyro_bias))
+                                      ini.field_model, bias_sensitivity=gyro_bias))
         if gyro_bias is not None:  # the turn-on bias, which the caller's estimate may not have removed
             graph.add(gtsam.PriorFactorVector(GYRO_BIAS_KEY, np.zeros(3), gtsam.noiseModel.Diagonal.Sigmas(
                 bias_prior_sigmas(ini.rig, 0.0)[3:])))

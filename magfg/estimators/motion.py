@@ -321,22 +321,22 @@ def compile_kernels(field_model, epm_position, epm_axis, epm_moment, gravity_wor
     values.insert(0, gtsam.Pose3())
     values.insert(1, np.zeros(3))
     values.insert(2, gtsam.imuBias.ConstantBias())
-    gyro_bias = (2, *gyro_bias_sensitivity(block), gtsam.imuBias.ConstantBias(), accel_bias_sensitivity(block))
+    sensitivity = (2, *gyro_bias_sensitivity(block), gtsam.imuBias.ConstantBias(), accel_bias_sensitivity(block))
     for with_imu in (False, True):
         offsets = in_block_offsets(block, gravity_world, with_imu=with_imu)
         moving_block_factor(0, 1, block, offsets, np.asarray(epm_moment, dtype=float), gtsam.noiseModel.Unit.Create(6),
-                            field_model, gyro_bias=gyro_bias if with_imu else None).linearize(values)
+                            field_model, bias_sensitivity=sensitivity if with_imu else None).linearize(values)
     _rest_statistics(block.accel, block.gyro, np.zeros(3))
 
 
 def moving_block_factor(pose_key, velocity_key, block, offsets, epm_moment, noise, field_model, rig_errors=None,
-                        gyro_bias=None):
+                        bias_sensitivity=None):
     """The block's field rows (3k) with configuration i at its own pose (``sample_poses``), on the
     keys (Pose3, Vector3 velocity m/s world). Field models of ``factors.compiled_rows`` run compiled.
 
     rig_errors: None, or (key, J_θ (3k, P)) of the graph's rig-error key (``magfg.estimators.rig_state``):
     the rows then predict field + J_θ θ, linear in θ (P,).
-    gyro_bias: None, or (key, S_rot, S_pos, reference) with ``gyro_bias_sensitivity``'s S: the gyro
+    bias_sensitivity: None, or (key, S_rot, S_pos, reference) with ``gyro_bias_sensitivity``'s S: the gyro
     bias δb (rad/s, sensor frame) beyond the one the offsets were integrated with turns and moves each
     configuration's pose to first order (Dᵢ → Exp(S_rot δb) Dᵢ, cᵢ → cᵢ + S_pos δb), chained through
     the rows' pose Jacobian at each linearization. reference None: the key is a Vector3 δb; else the
@@ -357,11 +357,11 @@ def moving_block_factor(pose_key, velocity_key, block, offsets, epm_moment, nois
         J_rig = np.array(rig_errors[1], dtype=float)
         if J_rig.shape[0] != rows:
             raise ValueError(f"rig-error rows have shape {J_rig.shape}, expected ({rows}, P)")
-    if gyro_bias is not None:
-        keys.append(gyro_bias[0])
-        S_rot, S_pos = (np.array(S, dtype=float) for S in gyro_bias[1:3])
-        reference = gyro_bias[3] if len(gyro_bias) > 3 else None
-        S_acc = np.array(gyro_bias[4], dtype=float) if len(gyro_bias) > 4 else None
+    if bias_sensitivity is not None:
+        keys.append(bias_sensitivity[0])
+        S_rot, S_pos = (np.array(S, dtype=float) for S in bias_sensitivity[1:3])
+        reference = bias_sensitivity[3] if len(bias_sensitivity) > 3 else None
+        S_acc = np.array(bias_sensitivity[4], dtype=float) if len(bias_sensitivity) > 4 else None
         if S_acc is not None and reference is None:
             raise ValueError("the accelerometer-bias sensitivity needs a ConstantBias key (a reference bias)")
     spec = kernel_spec(field_model)
@@ -369,7 +369,7 @@ def moving_block_factor(pose_key, velocity_key, block, offsets, epm_moment, nois
 
     def bias_rows(J_pose):
         """The rows' Jacobian on the gyro-bias key's tangent, (3k, 3), or (3k, 6) for a ConstantBias
-        ([accelerometer, gyroscope], the accelerometer's columns zero), from the pose Jacobian (k, 3, 6)."""
+        ([accelerometer, gyroscope], the accelerometer's columns zero without S_acc), from the pose Jacobian (k, 3, 6)."""
         J = np.zeros((len(J_pose), 3, 3 if reference is None else 6))
         _gyro_bias_rows(J_pose, c, S_rot, S_pos, J, J.shape[2] - 3)
         if S_acc is not None:
@@ -399,7 +399,7 @@ def moving_block_factor(pose_key, velocity_key, block, offsets, epm_moment, nois
             J_vD = J_v @ D_T
             J_pose = np.concatenate([J_w @ D_T - J_vD @ hat(c), J_vD], axis=-1)
             J_velocity = -tau[:, None, None] * (J_v @ np.swapaxes(Ri, -1, -2))
-        J_bias = None if gyro_bias is None else bias_rows(J_pose)
+        J_bias = None if bias_sensitivity is None else bias_rows(J_pose)
         return (field - measured).ravel(), J_pose.reshape(rows, 6), J_velocity.reshape(rows, 3), J_bias
 
     def error(this, values, H):
@@ -411,7 +411,7 @@ def moving_block_factor(pose_key, velocity_key, block, offsets, epm_moment, nois
         linear = []  # terms linear in their keys: (rows' Jacobian on the key's tangent, key index, value)
         if rig_errors is not None:
             linear.append((J_rig, 2, values.atVector(keys[2])))
-        if gyro_bias is not None:
+        if bias_sensitivity is not None:
             linear.append((J_bias, len(keys) - 1, bias_delta(values)))
         for J, _, value in linear:
             residual = residual + J @ value

@@ -393,14 +393,15 @@ class FixedLagLocalizer:
             if block.n_configurations:
                 offsets = in_block_offsets(block, self.rig.gravity_world, self._bias, with_imu=imu_link)
                 sigmas = noise_model(self.noise.field_sigmas(block.mag).ravel(), self.settings.robust)
-                # the offsets follow the chain's bias estimate (gyro: first order; accelerometer: exact) after the block is added; a
-                # graph's first block has no chain to estimate it (there the key would only loosen the pose)
-                gyro_bias = ((bias_key, *gyro_bias_sensitivity(block, self._bias), self._bias,
-                              accel_bias_sensitivity(block, self._bias))
-                             if imu_link and previous is not None else None)
+                # the offsets follow the chain's bias estimate after the block is added (gyro: first order,
+                # accelerometer: exactly); a graph's first block has no chain to estimate it (there the key
+                # would only loosen the pose)
+                bias_sensitivity = ((bias_key, *gyro_bias_sensitivity(block, self._bias), self._bias,
+                                     accel_bias_sensitivity(block, self._bias))
+                                    if imu_link and previous is not None else None)
                 factors.append(moving_block_factor(key, velocity_key, block, offsets, self.epm_moment, sigmas,
                                                    self.rig.field_model, self._rig_errors(block, index, initial_pose),
-                                                   gyro_bias))
+                                                   bias_sensitivity))
             # the accelerometer as gravity: without IMU factors, or on a graph's first key unless it is
             # seen moving (no IMU factor holds its readings yet; the initializer assumed rest too)
             if block.accel_count and (not imu_link or (previous is None and self.at_rest is not False)):
