@@ -12,8 +12,8 @@ from magfg.estimators.batch import batch_refine
 from magfg.estimators.blocks import blocks_of
 from magfg.estimators.initializer import GlobalInitializer, InitResult
 from magfg.estimators.blocks import merge_blocks
-from magfg.estimators.motion import (RestClock, accel_bias_sensitivity, gyro_bias_sensitivity, in_block_offsets, moving_block_factor,
-                                     resolve_motion_model, sample_poses)
+from magfg.estimators.motion import (RestClock, accel_bias_sensitivity, gyro_bias_sensitivity, in_block_offsets,
+                                     moving_block_factor, resolve_motion_model, sample_poses)
 from magfg.estimators.smoother import FixedLagLocalizer, SmootherSettings
 from magfg.sim.sensor_motion import MotionSpec
 from magfg.sim.simulator import SimulationSpec, simulate
@@ -201,9 +201,10 @@ def test_the_rows_follow_the_gyro_bias_to_first_order(rig):
 def test_the_offsets_follow_the_accelerometer_bias_exactly_and_the_rows_to_first_order(rig):
     """The same window, its offsets integrated with an accelerometer bias 0.01 m/s² per axis (the
     realistic budget's σ) off the truth: cᵢ is linear in the bias-corrected specific force, so the
-    sensitivity carries the offsets to the true bias's exactly; the rows, with the chain's ConstantBias at the truth, follow them to
-    first order (within 5 % of the difference's effect: 3 mm at the window's start), and their
-    Jacobian's accelerometer columns are central differences of the rows in the key's accelerometer part."""
+    sensitivity carries the offsets to the true bias's exactly; the rows, with the chain's ConstantBias
+    at the truth, follow them to first order (within 5 % of the difference's effect: 3 mm at the
+    window's start), and their Jacobian's accelerometer columns are central differences of the rows
+    in the key's accelerometer part."""
     window, true_bias, values, rows = turning_window(rig)
     used = gtsam.imuBias.ConstantBias(true_bias.accelerometer() - np.array([0.01, -0.01, 0.01]), true_bias.gyroscope())
     S_acc = accel_bias_sensitivity(window, used)

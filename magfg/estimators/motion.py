@@ -310,7 +310,7 @@ def _accel_bias_rows(J_pose, S_acc, out):
 
 def compile_kernels(field_model, epm_position, epm_axis, epm_moment, gravity_world):
     """Linearize a moving-block factor once on a two-sample block (epm_position, epm_axis (m, 3)
-    world, away from the origin), without IMU offsets and with them and their gyro-bias key, and put
+    world, away from the origin), without IMU offsets and with them and their bias key, and put
     it to the rest test, so that numba compiles the kernels for the argument types a smoother passes,
     before any data arrive."""
     block = Block(t=0.02, mag=np.zeros((2, 3)), epm_position=np.tile(epm_position, (2, 1, 1)),
@@ -368,8 +368,9 @@ def moving_block_factor(pose_key, velocity_key, block, offsets, epm_moment, nois
     last = LastLinearization()
 
     def bias_rows(J_pose):
-        """The rows' Jacobian on the gyro-bias key's tangent, (3k, 3), or (3k, 6) for a ConstantBias
-        ([accelerometer, gyroscope], the accelerometer's columns zero without S_acc), from the pose Jacobian (k, 3, 6)."""
+        """The rows' Jacobian on the bias key's tangent, (3k, 3) for a gyro-bias Vector3, or (3k, 6) for a
+        ConstantBias ([accelerometer, gyroscope], the accelerometer's columns zero without S_acc), from
+        the pose Jacobian (k, 3, 6)."""
         J = np.zeros((len(J_pose), 3, 3 if reference is None else 6))
         _gyro_bias_rows(J_pose, c, S_rot, S_pos, J, J.shape[2] - 3)
         if S_acc is not None:

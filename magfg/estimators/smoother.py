@@ -166,7 +166,7 @@ class FixedLagLocalizer:
         self._imu_params = preintegration_params(rig)
         self._preintegration = RunningPreintegration(self._imu_params)  # the IMU steps since the newest key
         self._reset_graph()
-        _compile_kernels(rig, self.epm_moment)
+        _compile_kernels(rig, self.epm_moment, self._imu_params)
 
     def _reset_graph(self):
         self._calibration = self._new_calibration_chain()
@@ -534,10 +534,11 @@ class FixedLagLocalizer:
         return 2.0 * sum(f.error(values) for f in self._newest_factors), rows
 
 
-def _compile_kernels(rig, epm_moment):
+def _compile_kernels(rig, epm_moment, imu_params):
     """Run the numba kernels of a block update and of the search once on a dummy configuration, for the
     argument types they get there, so that their compilation (seconds, on the first run after an
-    install; cached on disk after it) happens here and not in the first block of a live session."""
+    install; cached on disk after it) happens here and not in the first block of a live session.
+    ``imu_params``: the localizer's own preintegration parameters."""
     far, axis = warm_up_configuration(len(epm_moment))
     rig_error_information(np.eye(3), np.zeros(3), far, axis, epm_moment, np.ones((1, 3)))
     rig_error_rows(np.eye(3), np.zeros(3), far, axis, epm_moment)
@@ -546,8 +547,7 @@ def _compile_kernels(rig, epm_moment):
     for points in (1, WARM_UP_BATCH):
         rig.field_model(np.zeros((points, 3)), far, axis, epm_moment)
     compile_kernels(rig.field_model, far[0], axis[0], epm_moment, rig.gravity_world)
-    preintegrate(preintegration_params(rig), np.array([0.0, 0.02]), np.zeros((2, 3)), np.tile([0.0, 0.0, 9.81], (2, 1)),
-                 0.0, 0.02)
+    preintegrate(imu_params, np.array([0.0, 0.02]), np.zeros((2, 3)), np.tile([0.0, 0.0, 9.81], (2, 1)), 0.0, 0.02)
     worst_sigmas(np.eye(6), BLOCK_GATE)
 
 
