@@ -349,9 +349,11 @@ D-optimal gain at the estimator's posterior. Wall time {s['seconds']:.0f} s.""")
         ("Targets", targets),
         ("Where we differ, and why", """
 The paper reports that its EKF from T0 = I converged on every pose. On our smooth random arm paths it does
-not; choosing each block for information at the EKF's own estimate does not rescue the poses the filter
-loses in its first updates from T0 = I: the estimate the planner designs for is itself wrong there, and
-within the arm limits a block of 20 samples covers at most 4 cm and 0.4 rad per EPM, far from the
-independent configurations on which the EKF converges (observer10k diagnostics)."""),
+not, and choosing each block for information does not rescue the poses the filter loses in its first
+updates from T0 = I: there each update is a full Gauss–Newton step from a linearization far off, and more
+information per block makes it wilder (planned at the true pose, an oracle, the EKF converges less often:
+benchmarks/bench_active_bounds.py). Diversity within a block is what helps, and within the arm limits a
+block of 20 samples covers at most 4 cm and 0.4 rad per EPM, far from the independent configurations on
+which the EKF converges (observer10k diagnostics)."""),
     ]
     output.write_report("Active sensing: planned vs random EPM paths", comparison, sections)
