@@ -63,7 +63,7 @@ def main():
                 print(f"  m = {m} {path:17s} {estimator:8s} converged {_fmt(r['converged_fraction'], '{:.1%}'):>6s}  "
                       f"median n·k {_fmt(r['median_configurations'], '{:.0f}'):>5s}  "
                       f"final e_p {_fmt(None if r['median_final_position_error'] is None else 1e3 * r['median_final_position_error'], '{:.3f}')} mm  "
-                      f"window logdet {r['mean_window_logdet']:.1f}  N_c {_fmt(r['median_window_condition'], '{:.0f}')}"
+                      f"window logdet {r['mean_window_logdet']:.1f}  run logdet {r['mean_run_logdet']:.1f}  N_c {_fmt(r['median_window_condition'], '{:.0f}')}"
                       + (f"  first fix ≤ 0.4 s {r['first_fix_fraction']:.0%}" if "first_fix_fraction" in r else "")
                       + (f"  constraint held {r['constraint_fraction']:.0%}" if "constraint_fraction" in r else ""))
     print("targets:")
@@ -77,9 +77,11 @@ def main():
           f"smoother {_fmt(t['smoother_m1_planned_error_over_m2_random'], '{:.2f}')} "
           f"({'met' if met['m1_planned_reaches_m2_random'] else 'missed'})")
     print(f"  actuated gain retained ≥ 50 %: {_fmt(t['gain_retained'], '{:.0%}')} "
-          f"(planned {_fmt(t['m2_information_gain_nats'], '{:.2f}')} nats, actuated "
+          f"(per block over the run: planned {_fmt(t['m2_information_gain_nats'], '{:.2f}')} nats, actuated "
           f"{_fmt(t['m2_actuated_information_gain_nats'], '{:.2f}')} nats over random; "
-          f"{'met' if met['gain_retained'] else 'missed'})")
+          f"{'met' if met['gain_retained'] else 'missed'}); first block alone: planned "
+          f"{_fmt(t['m2_information_gain_nats_first_block'], '{:.2f}')}, actuated "
+          f"{_fmt(t['m2_actuated_information_gain_nats_first_block'], '{:.2f}')} nats")
     print(f"  figures and report: {args.out}")
 
 

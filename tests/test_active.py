@@ -80,3 +80,21 @@ def test_study_summary_holds_the_keys_scripts_compare(tmp_path):
             assert {"converged_fraction", "median_configurations"} <= set(row)
     assert summary["m=1"]["planned_actuated"]["ekf"]["constraint_fraction"] is not None
     assert (tmp_path / "active.png").exists() and "| m | path |" in (tmp_path / "report.md").read_text()
+
+
+def test_the_runs_information_is_the_mean_of_its_blocks_own_log_det(rig):
+    """The study's per-block information gain: each block's log det at the truth, averaged over the run;
+    checked against the first block's window figure and the blocks' information computed one by one."""
+    rng = np.random.default_rng(3)
+    params = active.Params(block=4)
+    scenario = active._scenario(rig, params, 2, 2, [0, 2, 0], 3)
+    rotation, position = scenario.rotation, scenario.position
+    shape = (2,) + scenario.epm_position.shape
+    run = argparse.Namespace(epm_position=np.broadcast_to(scenario.epm_position, shape).copy(),
+                             epm_axis=np.broadcast_to(scenario.epm_axis, shape).copy())
+    run.epm_position += rng.normal(scale=1e-3, size=shape)  # each sensor its own arms
+    mean = active._run_logdet(rig, params, rotation, position, run, scenario.epm_moment)
+    each = [active._window(rig, rotation, position, run.epm_position[:, k * 4:(k + 1) * 4],
+                           run.epm_axis[:, k * 4:(k + 1) * 4], scenario.epm_moment)["window_logdet"] for k in range(3)]
+    np.testing.assert_allclose(mean, np.mean(each, axis=0), rtol=1e-12)
+    assert np.all(np.ptp(each, axis=0) > 0.01)  # the blocks differ: a mean of one block would fail

@@ -5,13 +5,15 @@ localized on three path kinds under the same arm limits: ``random`` (the smooth 
 ``magfg simulate``), ``planned`` (``magfg.planning.BlockPlanner`` in the loop, each sensor its own
 arms, starting at rest where the random path starts) and ``planned_actuated`` (the same, holding the
 field at the estimated robot position within 5° and 5 % of a commanded field: the field the start
-configuration makes at the true pose). Estimators: the paper's EKF from T0 = I (batched, every pose)
+configuration makes at the workspace centre, where both estimators start). Estimators: the paper's EKF from T0 = I (batched, every pose)
 and the fixed-lag smoother (a subsample; its planner uses prior pose hypotheses until its first fix).
 
 Reported per (m, path, estimator): converged fraction and median configurations to convergence n·k
 (the paper's criterion: 150 consecutive blocks within 5 mm per axis and tr(I − R̂ᵀR) < 0.1), median
-final errors, and the first block's window at the true pose (log det, rank and condition number of its
-whitened information, Table I R as in the conditioning study); for the smoother, the share whose first
+final errors, the first block's window at the true pose (log det, rank and condition number of its
+whitened information, Table I R as in the conditioning study) and the mean over the run's blocks of each
+block's own log det there (the target's information gain per block: planned or actuated minus random,
+m = 2, the smoother's runs); for the smoother, the share whose first
 fix came from the first 0.4 s of data (the initializer's first attempt, on the first block alone, and
 within tolerance); for the actuated paths, the share of configurations within the tolerance.
 """
@@ -69,10 +71,26 @@ def _scenario(rig, params, m, poses, seed, blocks):
     return make_scenario(rig, m, params.block, blocks, poses, seed=seed, errors=params.errors)
 
 
+def _block_information(rig, rotation, position, epm_position, epm_axis, epm_moment):
+    """Whitened information (Table I R) at the truth, rotation (P, 3, 3), position (P, 3) m, of blocks of
+    configurations epm_position, epm_axis (P, ..., n, m, 3), world: (P, ..., 6, 6)."""
+    extra = (None,) * (np.ndim(epm_position) - 4)
+    return pose_information(rotation[(slice(None),) + extra], position[(slice(None),) + extra], epm_position,
+                            epm_axis, epm_moment, InformationWeights.paper(rig), rig.field_model, rig.up_world)
+
+
+def _run_logdet(rig, params, rotation, position, run, epm_moment):
+    """Mean over the run's blocks of each block's own log det of information at the truth (P,)."""
+    n_poses, samples, m = run.epm_position.shape[:3]
+    shape = (n_poses, samples // params.block, params.block, m, 3)
+    information = _block_information(rig, rotation, position, run.epm_position.reshape(shape),
+                                     run.epm_axis.reshape(shape), epm_moment)
+    return np.linalg.slogdet(information)[1].mean(axis=-1)
+
+
 def _window(rig, rotation, position, epm_position, epm_axis, epm_moment):
     """log det, rank and condition number of the first block's whitened information (Table I R) at the truth."""
-    information = pose_information(rotation, position, epm_position, epm_axis, epm_moment,
-                                   InformationWeights.paper(rig), rig.field_model, rig.up_world)
+    information = _block_information(rig, rotation, position, epm_position, epm_axis, epm_moment)
     eig = np.linalg.eigvalsh(information)
     rank = np.count_nonzero(eig > RANK_TOLERANCE * eig[..., -1:], axis=-1)
     return {"window_logdet": np.sum(np.log(np.maximum(eig, 1e-300)), axis=-1),
@@ -98,6 +116,7 @@ def _outcome(rig, params, scenario, rows, run, constraint):
            "first_ok_block": np.where(ok.any(axis=1), np.argmax(ok, axis=1), -1)}
     out.update(_window(rig, R, p, run.epm_position[:, :params.block], run.epm_axis[:, :params.block],
                        scenario.epm_moment))
+    out["run_logdet"] = _run_logdet(rig, params, R, p, run, scenario.epm_moment)
     if constraint is not None:
         # The estimate each block was planned from: the previous block's (before the first, the start T0 = I).
         previous = np.concatenate([np.zeros_like(run.position[:, :1]), run.position[:, :-1]], axis=1)
@@ -182,6 +201,7 @@ def _summarize(o, block, blocks, rate):
         "median_final_angle_deg": _median(o["final_angle_deg"]),
         "median_window_condition": _median(o["window_condition"]),
         "mean_window_logdet": float(np.mean(o["window_logdet"])),
+        "mean_run_logdet": float(np.mean(o["run_logdet"])),
         "window_full_rank_fraction": float(np.mean(o["window_rank"] == 6)),
     }
     if "diverged" in o:
@@ -216,12 +236,16 @@ def _targets(summary, params):
                                                        get(2, "random", "ekf", "median_final_position_error"))
     out["smoother_m1_planned_error_over_m2_random"] = ratio(get(1, "planned", "smoother", "median_final_position_error"),
                                                             get(2, "random", "smoother", "median_final_position_error"))
-    # The gain of the first block, where the smoother's planner designs for its prior (the EKF's for T0 = I).
+    # The gain per block over the whole run, at the truth (the smoother's runs: its estimate, where the
+    # constraint holds the field, settles after the first fix; the EKF's jumps for seconds), and that of the
+    # first block alone, where the smoother's planner designs for its prior (the EKF's for T0 = I).
     which = "smoother" if params.smoother_poses else "ekf"
-    random, planned, actuated = (get(2, p, which, "mean_window_logdet") for p in PATHS)
-    out["m2_information_gain_nats"] = None if planned is None else planned - random
-    out["m2_actuated_information_gain_nats"] = None if actuated is None else actuated - random
-    out["gain_retained"] = ratio(out["m2_actuated_information_gain_nats"], out["m2_information_gain_nats"])
+    for key, suffix in (("mean_run_logdet", ""), ("mean_window_logdet", "_first_block")):
+        random, planned, actuated = (get(2, p, which, key) for p in PATHS)
+        out[f"m2_information_gain_nats{suffix}"] = None if planned is None else planned - random
+        out[f"m2_actuated_information_gain_nats{suffix}"] = None if actuated is None else actuated - random
+        out[f"gain_retained{suffix}"] = ratio(out[f"m2_actuated_information_gain_nats{suffix}"],
+                                              out[f"m2_information_gain_nats{suffix}"])
     out["met"] = {
         "ekf_converged": converged is not None and converged >= TARGETS["ekf_converged_fraction"],
         "speedup": out["ekf_m2_speedup"] is not None and out["ekf_m2_speedup"] >= TARGETS["speedup"],
@@ -334,9 +358,11 @@ def _write_report(output, s, params):
         f"- m = 1 planned over m = 2 random, median final position error: EKF {_fmt(t['ekf_m1_planned_error_over_m2_random'], '{:.2f}')}, "
         f"smoother {_fmt(t['smoother_m1_planned_error_over_m2_random'], '{:.2f}')} (target ≤ 1): "
         f"{'met' if t['met']['m1_planned_reaches_m2_random'] else 'missed'}",
-        f"- information gain of the first block over random (m = 2, {'smoother' if params.smoother_poses else 'EKF'} runs, at the truth): planned {_fmt(t['m2_information_gain_nats'], '{:.2f}')} nats, "
+        f"- information gain per block over random, mean over the run (m = 2, {'smoother' if params.smoother_poses else 'EKF'} runs, at the truth): planned {_fmt(t['m2_information_gain_nats'], '{:.2f}')} nats, "
         f"actuated {_fmt(t['m2_actuated_information_gain_nats'], '{:.2f}')} nats: retained {_fmt(t['gain_retained'], '{:.0%}')} "
-        f"(target ≥ 50 %): {'met' if t['met']['gain_retained'] else 'missed'}",
+        f"(target ≥ 50 %): {'met' if t['met']['gain_retained'] else 'missed'}; the first block alone: planned "
+        f"{_fmt(t['m2_information_gain_nats_first_block'], '{:.2f}')} nats, actuated "
+        f"{_fmt(t['m2_actuated_information_gain_nats_first_block'], '{:.2f}')} nats",
     ])
     sections = [
         ("Method", f"""
