@@ -10,25 +10,30 @@ n = 20, on five kinds of EPM path:
 - ``independent``: every configuration drawn anew (no arm limits), the model of the paper's 100 %.
 Prints, per path kind, the converged fraction (the paper's criterion), the share of filters that
 diverged (estimate beyond 2 m of the workspace centre, frozen) and the median configurations to
-convergence n·k. The figures say whether information, or the filter's first updates from T0 = I,
-limit the convergence.
-Run: python benchmarks/bench_active_bounds.py [--poses N] [--candidates C] [--jobs J]
+convergence n·k, and draws them (benchmarks/out/active_bounds.png). The figures say whether
+information, or the filter's first updates from T0 = I, limit the convergence.
+Run: python benchmarks/bench_active_bounds.py [--poses N] [--candidates C] [--jobs J] [--out DIR]
 """
 
 import argparse
 import dataclasses
 import time
+from pathlib import Path
 
-import numpy as np
-from joblib import Parallel, delayed
+import matplotlib
 
-from magfg.core.metrics import convergence_step, within_tolerance
-from magfg.core.rig import load_rig
-from magfg.planning import BlockPlanner, PlannerSettings
-from magfg.sim.closed_loop import EkfLoop, FixedPath, closed_loop
-from magfg.sim.epm_paths import random_epm_paths
-from magfg.studies.batched_sim import make_scenario
-from magfg.studies.configurations import independent_configurations
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+from joblib import Parallel, delayed  # noqa: E402
+
+from magfg.core.metrics import convergence_step, within_tolerance  # noqa: E402
+from magfg.core.rig import load_rig  # noqa: E402
+from magfg.planning import BlockPlanner, PlannerSettings  # noqa: E402
+from magfg.sim.closed_loop import EkfLoop, FixedPath, closed_loop  # noqa: E402
+from magfg.sim.epm_paths import random_epm_paths  # noqa: E402
+from magfg.studies.batched_sim import make_scenario  # noqa: E402
+from magfg.studies.configurations import independent_configurations  # noqa: E402
 
 KINDS = ("random", "planned", "planned at the truth", "random, arms 10× faster", "independent")
 N_EPMS, BLOCK, BLOCKS = 2, 20, 200
@@ -80,15 +85,33 @@ def run_kind(kind, poses, candidates, seed):
     return float(converged.mean()), float(estimator.ekf.diverged.mean()), median, time.perf_counter() - start
 
 
+def plot(results, poses, path):
+    """Converged and diverged fractions per path kind, as bars."""
+    fig, ax = plt.subplots(figsize=(8.0, 3.8))
+    x = np.arange(len(KINDS))
+    ax.bar(x - 0.2, [r[0] for r in results], 0.4, color="tab:green", label="converged (paper's criterion)")
+    ax.bar(x + 0.2, [r[1] for r in results], 0.4, color="tab:red", label="diverged (frozen)")
+    ax.axhline(0.99, color="black", linestyle="--", linewidth=1, label="issue 12's target 99 %")
+    ax.set_xticks(x, [kind.replace(", ", ",\n").replace(" at the", "\nat the") for kind in KINDS], fontsize=8)
+    ax.set_ylim(0, 1.2)
+    ax.set_ylabel("fraction of poses")
+    ax.set_title(f"paper's EKF from T0 = I, m = {N_EPMS}, {poses} poses, {BLOCKS} blocks of n = {BLOCK}", fontsize=9)
+    ax.legend(fontsize=7, loc="upper left", ncol=3)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+
+
 def main():
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--poses", type=int, default=200, help="poses per path kind (default 200)")
     parser.add_argument("--candidates", type=int, default=128, help="planner candidates per block (default 128)")
     parser.add_argument("--jobs", type=int, default=-1, help="joblib n_jobs (default: one worker per core)")
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--out", type=Path, default=Path(__file__).parent / "out")
     args = parser.parse_args()
-    results = Parallel(n_jobs=args.jobs)(delayed(run_kind)(kind, args.poses, args.candidates, args.seed)
-                                         for kind in KINDS)
+    print(f"{len(KINDS)} path kinds, {args.poses} poses each (the planned ones take minutes):", flush=True)
+    results = Parallel(n_jobs=args.jobs, verbose=10)(delayed(run_kind)(kind, args.poses, args.candidates, args.seed)
+                                                     for kind in KINDS)
     print(f"paper's EKF from T0 = I, m = {N_EPMS}, {args.poses} poses, {BLOCKS} blocks of n = {BLOCK}, noise only, "
           f"planner {args.candidates} candidates:")
     print("| EPM path | converged | diverged | median n·k | s |")
@@ -96,6 +119,9 @@ def main():
     for kind, (converged, diverged, median, seconds) in zip(KINDS, results):
         print(f"| {kind} | {converged:.1%} | {diverged:.1%} | {'–' if median is None else f'{median:.0f}'} "
               f"| {seconds:.0f} |")
+    args.out.mkdir(parents=True, exist_ok=True)
+    plot(results, args.poses, args.out / "active_bounds.png")
+    print(f"figure: {args.out / 'active_bounds.png'}")
 
 
 if __name__ == "__main__":
