@@ -84,7 +84,7 @@ def test_study_summary_holds_the_keys_scripts_compare(tmp_path):
 
 def test_the_runs_information_is_the_mean_of_its_blocks_own_log_det(rig):
     """The study's per-block information gain: each block's log det at the truth, averaged over the run;
-    checked against the first block's window figure and the blocks' information computed one by one."""
+    checked against the blocks' information computed one block-long run at a time."""
     rng = np.random.default_rng(3)
     params = active.Params(block=4)
     scenario = active._scenario(rig, params, 2, 2, [0, 2, 0], 3)
@@ -93,8 +93,13 @@ def test_the_runs_information_is_the_mean_of_its_blocks_own_log_det(rig):
     run = argparse.Namespace(epm_position=np.broadcast_to(scenario.epm_position, shape).copy(),
                              epm_axis=np.broadcast_to(scenario.epm_axis, shape).copy())
     run.epm_position += rng.normal(scale=1e-3, size=shape)  # each sensor its own arms
-    mean = active._run_logdet(rig, params, rotation, position, run, scenario.epm_moment)
-    each = [active._window(rig, rotation, position, run.epm_position[:, k * 4:(k + 1) * 4],
-                           run.epm_axis[:, k * 4:(k + 1) * 4], scenario.epm_moment)["window_logdet"] for k in range(3)]
+    information = active._blocks_information(rig, params, rotation, position, run, scenario.epm_moment)
+    mean = np.linalg.slogdet(information)[1].mean(axis=1)
+    each = []
+    for k in range(3):
+        block = argparse.Namespace(epm_position=run.epm_position[:, k * 4:(k + 1) * 4],
+                                   epm_axis=run.epm_axis[:, k * 4:(k + 1) * 4])
+        information = active._blocks_information(rig, params, rotation, position, block, scenario.epm_moment)
+        each.append(active._window(information[:, 0])["window_logdet"])
     np.testing.assert_allclose(mean, np.mean(each, axis=0), rtol=1e-12)
     assert np.all(np.ptp(each, axis=0) > 0.01)  # the blocks differ: a mean of one block would fail

@@ -5,8 +5,9 @@ localized on three path kinds under the same arm limits: ``random`` (the smooth 
 ``magfg simulate``), ``planned`` (``magfg.planning.BlockPlanner`` in the loop, each sensor its own
 arms, starting at rest where the random path starts) and ``planned_actuated`` (the same, holding the
 field at the estimated robot position within 5° and 5 % of a commanded field: the field the start
-configuration makes at the workspace centre, where both estimators start). Estimators: the paper's EKF from T0 = I (batched, every pose)
-and the fixed-lag smoother (a subsample; its planner uses prior pose hypotheses until its first fix).
+configuration makes at the workspace centre, where both estimators start). Estimators: the paper's EKF
+from T0 = I (batched, every pose) and the fixed-lag smoother (a subsample; its planner uses prior pose
+hypotheses until its first fix).
 
 Reported per (m, path, estimator): converged fraction and median configurations to convergence n·k
 (the paper's criterion: 150 consecutive blocks within 5 mm per axis and tr(I − R̂ᵀR) < 0.1), median
@@ -71,26 +72,19 @@ def _scenario(rig, params, m, poses, seed, blocks):
     return make_scenario(rig, m, params.block, blocks, poses, seed=seed, errors=params.errors)
 
 
-def _block_information(rig, rotation, position, epm_position, epm_axis, epm_moment):
-    """Whitened information (Table I R) at the truth, rotation (P, 3, 3), position (P, 3) m, of blocks of
-    configurations epm_position, epm_axis (P, ..., n, m, 3), world: (P, ..., 6, 6)."""
-    extra = (None,) * (np.ndim(epm_position) - 4)
-    return pose_information(rotation[(slice(None),) + extra], position[(slice(None),) + extra], epm_position,
-                            epm_axis, epm_moment, InformationWeights.paper(rig), rig.field_model, rig.up_world)
-
-
-def _run_logdet(rig, params, rotation, position, run, epm_moment):
-    """Mean over the run's blocks of each block's own log det of information at the truth (P,)."""
+def _blocks_information(rig, params, rotation, position, run, epm_moment):
+    """Whitened information (Table I R), (P, K, 6, 6), of each of the K blocks of a run's configurations
+    (``run.epm_position``, ``run.epm_axis`` (P, K·n, m, 3), world) at the true poses, rotation (P, 3, 3)
+    and position (P, 3) m."""
     n_poses, samples, m = run.epm_position.shape[:3]
     shape = (n_poses, samples // params.block, params.block, m, 3)
-    information = _block_information(rig, rotation, position, run.epm_position.reshape(shape),
-                                     run.epm_axis.reshape(shape), epm_moment)
-    return np.linalg.slogdet(information)[1].mean(axis=-1)
+    return pose_information(rotation[:, None], position[:, None], run.epm_position.reshape(shape),
+                            run.epm_axis.reshape(shape), epm_moment, InformationWeights.paper(rig), rig.field_model,
+                            rig.up_world)
 
 
-def _window(rig, rotation, position, epm_position, epm_axis, epm_moment):
-    """log det, rank and condition number of the first block's whitened information (Table I R) at the truth."""
-    information = _block_information(rig, rotation, position, epm_position, epm_axis, epm_moment)
+def _window(information):
+    """log det, rank and condition number of whitened information (..., 6, 6)."""
     eig = np.linalg.eigvalsh(information)
     rank = np.count_nonzero(eig > RANK_TOLERANCE * eig[..., -1:], axis=-1)
     return {"window_logdet": np.sum(np.log(np.maximum(eig, 1e-300)), axis=-1),
@@ -114,9 +108,9 @@ def _outcome(rig, params, scenario, rows, run, constraint):
     out = {"converged_step": step, "final_position_error": np.linalg.norm(run.position[:, -1] - p, axis=-1),
            "final_angle_deg": angle_error_deg(R, run.rotation[:, -1]),
            "first_ok_block": np.where(ok.any(axis=1), np.argmax(ok, axis=1), -1)}
-    out.update(_window(rig, R, p, run.epm_position[:, :params.block], run.epm_axis[:, :params.block],
-                       scenario.epm_moment))
-    out["run_logdet"] = _run_logdet(rig, params, R, p, run, scenario.epm_moment)
+    information = _blocks_information(rig, params, R, p, run, scenario.epm_moment)  # (P, K, 6, 6)
+    out.update(_window(information[:, 0]))  # the first block's
+    out["run_logdet"] = np.linalg.slogdet(information)[1].mean(axis=1)
     if constraint is not None:
         # The estimate each block was planned from: the previous block's (before the first, the start T0 = I).
         previous = np.concatenate([np.zeros_like(run.position[:, :1]), run.position[:, :-1]], axis=1)
